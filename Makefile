@@ -1,0 +1,51 @@
+# mjcbf: `make demo` and `make test` are the README's quick start; both set up what they need.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.stamp-install
+GL_STAMP := $(VENV)/.stamp-gl
+EXTRAS ?= dev
+
+.PHONY: setup gl demo test lint bench clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet -e ".[$(EXTRAS)]"
+	touch $@
+
+# Headless GL for mujoco.Renderer: EGL (Mesa, software llvmpipe) and OSMesa as the fallback.
+$(GL_STAMP): | $(PY)
+	@if ldconfig -p | grep -q 'libEGL.so.1' && ldconfig -p | grep -q 'libEGL_mesa.so.0' \
+	   && ldconfig -p | grep -q 'libOSMesa.so'; then \
+	  echo "headless GL libraries present"; \
+	elif [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null; then \
+	  echo "installing headless GL libraries (libegl1, libegl-mesa0, libgl1-mesa-dri, libosmesa6)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	    libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libosmesa6 >/dev/null; \
+	else \
+	  echo "warning: cannot install headless GL libraries (need root and apt-get); rendering may be unavailable"; \
+	fi
+	touch $@
+
+setup: $(STAMP) $(GL_STAMP)
+
+demo: setup
+	$(PY) -m mjcbf.cli demo --out out
+
+lint: setup
+	$(VENV)/bin/ruff check mjcbf tests benchmarks
+	$(VENV)/bin/ruff format --check mjcbf tests benchmarks
+	$(VENV)/bin/mypy
+
+test: setup lint
+	$(PY) -m pytest
+
+bench: setup
+	$(PY) -m mjcbf.cli bench speed --out benchmarks/results/speed
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache

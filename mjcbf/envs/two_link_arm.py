@@ -1,0 +1,254 @@
+"""``mjcbf/TwoLinkArm-v0``: the paper's point-mass 2-link arm as a Gymnasium MuJoCo environment."""
+
+from __future__ import annotations
+
+from importlib import resources
+from typing import Any
+
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+from numpy.typing import NDArray
+
+from mjcbf.envs.model import ArmParameters, build_model
+from mjcbf.envs.scenarios import get_scenario
+from mjcbf.errors import InvalidParameterError
+
+_DEFAULT_SIZE = 640, 480
+_OBS_DIM = 13  # cos q (2), sin q (2), q̇ (2), r (2), end effector (2), obstacle centre (2), radius
+_RESET_MARGIN = 0.05  # [m] a sampled start keeps at least this distance from the obstacle surface
+_MAX_RESET_TRIES = 1000
+
+Array = NDArray[np.float64]
+
+
+def wrap_angle(angle: Array) -> Array:
+    """Wrap angles to [-π, π) [rad]."""
+    return np.asarray((angle + np.pi) % (2.0 * np.pi) - np.pi, dtype=np.float64)
+
+
+def _quat_z(angle: float) -> Array:
+    return np.array([np.cos(angle / 2.0), 0.0, 0.0, np.sin(angle / 2.0)])
+
+
+class TwoLinkArmEnv(MujocoEnv):
+    """Planar point-mass 2-link arm with a spherical keep-out region (Farras & Hatanaka, Sec. 4-5).
+
+    Action: normalized ctrl in [-1, 1]^2; joint torque τ = gear x ctrl [N m].
+    Observation (float64, shape (13,)): cos q, sin q, q̇ [rad/s], reference r [rad], end-effector
+    position [m], obstacle centre y_o [m] and radius δ_o [m].
+    Reward: -(‖wrap(q - r)‖² + c ‖ctrl‖²), the soft objective (4) with a control cost.
+    ``info``: ``reward_tracking``, ``reward_ctrl``, ``V`` (end effector to obstacle surface [m] after
+    the step) and ``cost`` (1.0 if V < 0 after any physics step of this env step, else 0.0).
+
+    ``reset(options={"scenario": "paper"})`` (or ``"paper-vertical"``) starts the exact set-up of
+    Sec. 5.1; a plain reset samples q with the tip outside the obstacle, q̇ = 0, a random reference
+    and, with ``randomize_obstacle=True``, a random obstacle. All of it is deterministic given the seed.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array", "depth_array"], "render_fps": 1000}
+
+    def __init__(
+        self,
+        m1: float = 1.0,
+        m2: float = 1.0,
+        l1: float = 1.0,
+        l2: float = 1.0,
+        gravity: float = 0.0,
+        timestep: float = 0.001,
+        integrator: str = "rk4",
+        obstacle_center: tuple[float, float] = (0.0, -2.0),
+        obstacle_radius: float = 0.2,
+        gear: float = 100.0,
+        frame_skip: int = 1,
+        ctrl_cost_weight: float = 1e-3,
+        randomize_obstacle: bool = False,
+        render_mode: str | None = None,
+        width: int = _DEFAULT_SIZE[0],
+        height: int = _DEFAULT_SIZE[1],
+        camera_name: str | None = "overview",
+    ) -> None:
+        self.params = ArmParameters(
+            m1=m1,
+            m2=m2,
+            l1=l1,
+            l2=l2,
+            gravity=gravity,
+            timestep=timestep,
+            integrator=integrator,
+            obstacle_center=obstacle_center,
+            obstacle_radius=obstacle_radius,
+            gear=gear,
+        )
+        if int(frame_skip) != frame_skip or frame_skip < 1:
+            raise InvalidParameterError(f"frame_skip must be an integer >= 1, got {frame_skip!r}")
+        if not np.isfinite(ctrl_cost_weight) or ctrl_cost_weight < 0:
+            raise InvalidParameterError(
+                f"ctrl_cost_weight must be a finite number >= 0, got {ctrl_cost_weight!r}"
+            )
+        self.ctrl_cost_weight = float(ctrl_cost_weight)
+        self.randomize_obstacle = bool(randomize_obstacle)
+        self.metadata = {
+            **type(self).metadata,
+            "render_fps": round(1.0 / (timestep * frame_skip)),
+        }
+        self.reference = np.zeros(2)
+        self.obstacle_center = np.array(self.params.obstacle_center, dtype=np.float64)
+        self.obstacle_radius = self.params.obstacle_radius
+        self._scenario_options: dict[str, Any] = {}
+        self._substep_cost = 0.0
+        asset = resources.files("mjcbf.assets").joinpath("two_link_arm.xml")
+        MujocoEnv.__init__(
+            self,
+            str(asset),
+            int(frame_skip),
+            observation_space=spaces.Box(-np.inf, np.inf, shape=(_OBS_DIM,), dtype=np.float64),
+            render_mode=render_mode,
+            width=width,
+            height=height,
+            camera_name=camera_name,
+        )
+        self._site_id = self.model.site("end_effector").id
+        self._obstacle_mocap = int(self.model.body("obstacle").mocapid[0])
+        self._obstacle_geom = self.model.geom("obstacle_geom").id
+        self._ref1_mocap = int(self.model.body("reference_link1").mocapid[0])
+        self._ref2_mocap = int(self.model.body("reference_link2").mocapid[0])
+
+    # --- MujocoEnv hooks -------------------------------------------------------------------
+    def _initialize_simulation(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        model = build_model(self.params)
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
+        return model, mujoco.MjData(model)
+
+    def _set_action_space(self) -> spaces.Box:
+        low, high = self.model.actuator_ctrlrange.copy().T
+        self.action_space = spaces.Box(low=low, high=high, dtype=np.float64)
+        return self.action_space
+
+    def _step_mujoco_simulation(self, ctrl: Array, n_frames: int) -> None:
+        self.data.ctrl[:] = ctrl
+        for _ in range(n_frames):
+            mujoco.mj_step(self.model, self.data)
+            if self.surface_distance() < 0.0:
+                self._substep_cost = 1.0
+
+    # --- quantities -----------------------------------------------------------------------
+    @property
+    def q(self) -> Array:
+        """Joint angles [rad]. Shape (2,)."""
+        return self.data.qpos.copy()
+
+    def end_effector(self) -> Array:
+        """End-effector position in the arm's plane, from the current qpos [m]. Shape (2,)."""
+        mujoco.mj_kinematics(self.model, self.data)
+        return self.data.site_xpos[self._site_id, :2].copy()
+
+    def surface_distance(self) -> float:
+        """V = ‖p - y_o‖ - δ_o, recomputed from qpos by forward kinematics [m]."""
+        p = self.end_effector()
+        return float(np.linalg.norm(p - self.obstacle_center) - self.obstacle_radius)
+
+    @property
+    def obstacles(self) -> tuple[Any, ...]:
+        """The current keep-out region as ``(mjcbf.Sphere,)`` for a filter or wrapper."""
+        from mjcbf.safety.barriers import Sphere
+
+        return (Sphere(center=tuple(self.obstacle_center), radius=self.obstacle_radius),)
+
+    def _get_obs(self) -> Array:
+        q = self.data.qpos
+        return np.concatenate(
+            [
+                np.cos(q),
+                np.sin(q),
+                self.data.qvel,
+                self.reference,
+                self.end_effector(),
+                self.obstacle_center,
+                [self.obstacle_radius],
+            ]
+        )
+
+    # --- Gymnasium API ----------------------------------------------------------------------
+    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:
+        self._substep_cost = 0.0
+        self.do_simulation(action, self.frame_skip)
+        tracking = float(np.sum(wrap_angle(self.data.qpos - self.reference) ** 2))
+        ctrl = float(np.sum(np.square(self.data.ctrl)))
+        reward_tracking, reward_ctrl = -tracking, -self.ctrl_cost_weight * ctrl
+        obs = self._get_obs()
+        info = {
+            "reward_tracking": reward_tracking,
+            "reward_ctrl": reward_ctrl,
+            "V": self.surface_distance(),
+            "cost": self._substep_cost,
+        }
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward_tracking + reward_ctrl, False, False, info
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Array, dict[str, Any]]:
+        self._scenario_options = dict(options or {})
+        return super().reset(seed=seed, options=options)
+
+    def reset_model(self) -> Array:
+        name = self._scenario_options.get("scenario")
+        gravity = self.params.gravity
+        if name is not None:
+            scenario = get_scenario(str(name))
+            gravity = scenario.gravity
+            self.obstacle_center = np.array(scenario.obstacle_center, dtype=np.float64)
+            self.obstacle_radius = scenario.obstacle_radius
+            self.reference = np.array(scenario.reference, dtype=np.float64)
+            self._apply_obstacle()
+            self.set_state(np.array(scenario.q0), np.array(scenario.qd0))
+        else:
+            self._sample_obstacle()
+            self.reference = self.np_random.uniform(-np.pi, np.pi, size=2)
+            self._sample_safe_start()
+        self.model.opt.gravity[:] = (0.0, -gravity, 0.0)
+        self._place_reference()
+        mujoco.mj_forward(self.model, self.data)
+        return self._get_obs()
+
+    def _get_reset_info(self) -> dict[str, Any]:
+        return {"V": self.surface_distance(), "cost": float(self.surface_distance() < 0.0)}
+
+    # --- helpers --------------------------------------------------------------------------
+    def _sample_obstacle(self) -> None:
+        if self.randomize_obstacle:
+            reach = self.params.l1 + self.params.l2
+            angle = self.np_random.uniform(-np.pi, np.pi)
+            dist = self.np_random.uniform(0.35, 0.9) * reach
+            self.obstacle_center = dist * np.array([np.cos(angle), np.sin(angle)])
+            self.obstacle_radius = float(self.np_random.uniform(0.05, 0.15) * reach)
+        else:
+            self.obstacle_center = np.array(self.params.obstacle_center, dtype=np.float64)
+            self.obstacle_radius = self.params.obstacle_radius
+        self._apply_obstacle()
+
+    def _apply_obstacle(self) -> None:
+        self.data.mocap_pos[self._obstacle_mocap, :2] = self.obstacle_center
+        self.model.geom_size[self._obstacle_geom, 0] = self.obstacle_radius
+
+    def _sample_safe_start(self) -> None:
+        for _ in range(_MAX_RESET_TRIES):
+            self.set_state(self.np_random.uniform(-np.pi, np.pi, size=2), np.zeros(2))
+            if self.surface_distance() >= _RESET_MARGIN:
+                return
+        raise InvalidParameterError(
+            "could not sample a start outside the obstacle: the obstacle covers the workspace "
+            f"(centre {self.obstacle_center.tolist()}, radius {self.obstacle_radius})"
+        )
+
+    def _place_reference(self) -> None:
+        r1, r12 = self.reference[0], self.reference[0] + self.reference[1]
+        elbow = self.params.l1 * np.array([np.cos(r1), np.sin(r1), 0.0])
+        self.data.mocap_pos[self._ref1_mocap] = 0.0
+        self.data.mocap_quat[self._ref1_mocap] = _quat_z(r1)
+        self.data.mocap_pos[self._ref2_mocap] = elbow
+        self.data.mocap_quat[self._ref2_mocap] = _quat_z(r12)

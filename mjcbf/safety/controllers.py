@@ -1,0 +1,61 @@
+"""Nominal controllers that return env actions (ctrl), e.g. the PD of Eq. 5."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from mjcbf.errors import InvalidParameterError
+from mjcbf.safety.dynamics import ActuatorMap
+
+Array = NDArray[np.float64]
+
+
+class PDController:
+    """The PD law of Eq. 5, τ = M(q) (K_p (r − q) − K_d q̇), as ctrl u with B u = τ.
+
+    M comes from ``mj_fullM``; B from the model's (affine) actuators; u solves B u = τ in the
+    least-squares sense (exactly for the paper's arm, B = gear·I).
+
+    Args:
+        model: MuJoCo model (hinge or slide joints: nq == nv).
+        reference: r [rad]. Shape (nv,).
+        kp: K_p > 0 [1/s^2].
+        kd: K_d > 0 [1/s].
+    """
+
+    def __init__(
+        self, model: mujoco.MjModel, reference: Sequence[float], kp: float = 0.1, kd: float = 0.05
+    ) -> None:
+        if model.nq != model.nv:
+            raise InvalidParameterError(
+                f"PDController needs nq == nv (hinge/slide joints), got nq={model.nq}, nv={model.nv}"
+            )
+        for name, gain in (("kp", kp), ("kd", kd)):
+            if not np.isfinite(gain) or gain <= 0:
+                raise InvalidParameterError(f"{name} must be a finite number > 0, got {gain!r}")
+        r = np.asarray(reference, dtype=np.float64)
+        if r.shape != (model.nv,) or not np.all(np.isfinite(r)):
+            raise InvalidParameterError(
+                f"reference must be {model.nv} finite numbers [rad], got {reference!r}"
+            )
+        self.model, self.reference, self.kp, self.kd = model, r, float(kp), float(kd)
+        self._actuators = ActuatorMap(model)
+        self._M = np.zeros((model.nv, model.nv))
+
+    def torque(self, data: mujoco.MjData) -> Array:
+        """τ of Eq. 5 [N m]. Shape (nv,). Needs M(q) current (``mj_forward`` or ``mj_step``)."""
+        mujoco.mj_fullM(self.model, data, self._M)
+        return np.asarray(
+            self._M @ (self.kp * (self.reference - data.qpos) - self.kd * data.qvel),
+            dtype=np.float64,
+        )
+
+    def __call__(self, data: mujoco.MjData) -> Array:
+        """The action (ctrl) whose actuator torque is τ of Eq. 5."""
+        B = self._actuators.B(data)
+        u, *_ = np.linalg.lstsq(B, self.torque(data), rcond=None)
+        return np.asarray(u, dtype=np.float64)

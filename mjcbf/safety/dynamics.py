@@ -1,0 +1,198 @@
+"""The quantities of Eqs. 9-13 at one point of the robot, read from MuJoCo (design.md, "The math").
+
+With no contact active, ``M(q) q̈ = B u + c`` where ``u = data.ctrl`` and
+``c = c_act + qfrc_passive + qfrc_applied + Jᵀ xfrc_applied − qfrc_bias``. MuJoCo gathers all but
+the actuator part in ``qfrc_smooth``, so ``c = qfrc_smooth − qfrc_actuator + c_act``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from mjcbf.errors import UnknownNameError, UnsupportedModelError
+
+Array = NDArray[np.float64]
+
+_AFFINE_BIAS = (int(mujoco.mjtBias.mjBIAS_NONE), int(mujoco.mjtBias.mjBIAS_AFFINE))
+_CONSTANT_MOMENT_JOINTS = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+
+
+class PointState(NamedTuple):
+    """Kinematics of the point p and the control-affine map of its acceleration.
+
+    ``p̈ = J̇q̇ + J M⁻¹ (B u + c) = jdot_qdot + JMinvB @ u + JMinvc``. All in world coordinates.
+
+    Attributes:
+        p: Position [m]. Shape (3,).
+        v: Velocity ṗ = J q̇ [m/s]. Shape (3,).
+        jdot_qdot: J̇ q̇ [m/s^2]. Shape (3,).
+        JMinvB: J M⁻¹ B [m/s^2 per ctrl unit]. Shape (3, nu).
+        JMinvc: J M⁻¹ c [m/s^2]. Shape (3,).
+    """
+
+    p: Array
+    v: Array
+    jdot_qdot: Array
+    JMinvB: Array
+    JMinvc: Array
+
+
+def resolve_point(model: mujoco.MjModel, point: str) -> tuple[str, int]:
+    """``("site", id)`` or ``("body", id)`` for a site or body name; else list the names there are."""
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, point)
+    if site >= 0:
+        return "site", int(site)
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, point)
+    if body > 0:  # body 0 is the world: it never moves
+        return "body", int(body)
+    sites = [model.site(i).name for i in range(model.nsite) if model.site(i).name]
+    bodies = [model.body(i).name for i in range(1, model.nbody) if model.body(i).name]
+    raise UnknownNameError(
+        f"unknown point {point!r}: it is neither a site nor a body of the model; "
+        f"sites: {', '.join(sites) or '(none)'}; bodies: {', '.join(bodies) or '(none)'}"
+    )
+
+
+def check_affine_actuators(model: mujoco.MjModel) -> None:
+    """Refuse actuators whose force is not affine in ctrl (activation dynamics, gain or force limits)."""
+    for i in range(model.nu):
+        name = model.actuator(i).name or f"#{i}"
+        if model.actuator_dyntype[i] != mujoco.mjtDyn.mjDYN_NONE:
+            raise UnsupportedModelError(
+                f"actuator {name!r} has activation dynamics (dyntype "
+                f"{mujoco.mjtDyn(model.actuator_dyntype[i]).name}); the CBF needs force affine in ctrl: "
+                "use motor, position, velocity or general actuators with dyntype='none'"
+            )
+        if model.actuator_gaintype[i] != mujoco.mjtGain.mjGAIN_FIXED:
+            raise UnsupportedModelError(
+                f"actuator {name!r} has gaintype {mujoco.mjtGain(model.actuator_gaintype[i]).name}; "
+                "only fixed gains (gaintype='fixed') keep the force affine in ctrl"
+            )
+        if model.actuator_biastype[i] not in _AFFINE_BIAS:
+            raise UnsupportedModelError(
+                f"actuator {name!r} has biastype {mujoco.mjtBias(model.actuator_biastype[i]).name}; "
+                "only biastype 'none' or 'affine' keep the force affine in ctrl"
+            )
+        if model.actuator_forcelimited[i]:
+            raise UnsupportedModelError(
+                f"actuator {name!r} limits its force (forcerange); the clamp makes the force "
+                "non-affine in ctrl: remove forcerange and limit ctrl with ctrlrange instead"
+            )
+
+
+def actuator_moment(model: mujoco.MjModel, data: mujoco.MjData, out: Array) -> Array:
+    """Dense actuator moment (the transmission Jacobian) into ``out``. Shape (nu, nv)."""
+    mujoco.mju_sparse2dense(
+        out, data.actuator_moment, data.moment_rownnz, data.moment_rowadr, data.moment_colind
+    )
+    return out
+
+
+def _constant_moment(model: mujoco.MjModel) -> Array | None:
+    """The moment matrix when every actuator drives a hinge or slide joint directly, else None."""
+    moment = np.zeros((model.nu, model.nv))
+    for i in range(model.nu):
+        if model.actuator_trntype[i] != mujoco.mjtTrn.mjTRN_JOINT:
+            return None
+        joint = int(model.actuator_trnid[i, 0])
+        if model.jnt_type[joint] not in _CONSTANT_MOMENT_JOINTS:
+            return None
+        moment[i, model.jnt_dofadr[joint]] = model.actuator_gear[i, 0]
+    return moment
+
+
+class ActuatorMap:
+    """``qfrc_actuator = B u + c_act`` for actuators affine in ctrl (design.md).
+
+    ``B = actuator_momentᵀ diag(gain)`` [N m per ctrl unit], shape (nv, nu); constant (computed
+    once) when every actuator drives a hinge or slide joint, else read from ``data`` each call.
+    """
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        check_affine_actuators(model)
+        self.model = model
+        self.gain = model.actuator_gainprm[:, 0].copy()
+        self.bias = model.actuator_biasprm[:, :3].copy()
+        self.has_bias = bool(np.any(self.bias != 0.0))
+        constant = _constant_moment(model)
+        self.constant = constant is not None
+        self._moment = constant if constant is not None else np.zeros((model.nu, model.nv))
+        self._B = (self._moment * self.gain[:, None]).T.copy()
+
+    def B(self, data: mujoco.MjData) -> Array:
+        """B(q) [N m per ctrl unit]. Shape (nv, nu). Valid after ``mj_forward``."""
+        if not self.constant:
+            actuator_moment(self.model, data, self._moment)
+            np.multiply(self._moment.T, self.gain, out=self._B)
+        return self._B
+
+    def c_act(self, data: mujoco.MjData) -> Array:
+        """Actuator bias forces mapped to joints, momentᵀ (b0 + b1 length + b2 velocity) [N m]."""
+        if not self.has_bias:
+            return np.zeros(self.model.nv)
+        force = self.bias[:, 0] + self.bias[:, 1] * data.actuator_length
+        force = force + self.bias[:, 2] * data.actuator_velocity
+        if not self.constant:
+            actuator_moment(self.model, data, self._moment)
+        return np.asarray(self._moment.T @ force, dtype=np.float64)
+
+
+class PointDynamics:
+    """p, ṗ, J̇q̇, J M⁻¹ B and J M⁻¹ c at a site or body, from ``mj_jacSite``/``mj_jacBody``,
+    ``mj_jacDot`` and ``mj_solveM``. Buffers are allocated once; call after ``mj_forward``.
+
+    Args:
+        model: The MuJoCo model.
+        point: Name of a site or a body (a body's point is its frame origin, ``xpos``).
+    """
+
+    def __init__(self, model: mujoco.MjModel, point: str) -> None:
+        self.model = model
+        self.kind, self.id = resolve_point(model, point)
+        self.body = int(model.site_bodyid[self.id]) if self.kind == "site" else self.id
+        self.actuators = ActuatorMap(model)
+        nv, nu = model.nv, model.nu
+        self._jacp = np.zeros((3, nv))
+        self._jacdot = np.zeros((3, nv))
+        self._rhs = np.zeros((nu + 1, nv))
+        self._sol = np.zeros((nu + 1, nv))
+        self._nu = nu
+
+    def position(self, data: mujoco.MjData) -> Array:
+        """p [m] as MuJoCo last computed it (after ``mj_kinematics``). Shape (3,)."""
+        return data.site_xpos[self.id] if self.kind == "site" else data.xpos[self.id]
+
+    def jacobian(self, data: mujoco.MjData) -> Array:
+        """Translational Jacobian J = ∂p/∂q [m/rad], into a reused buffer. Shape (3, nv)."""
+        if self.kind == "site":
+            mujoco.mj_jacSite(self.model, data, self._jacp, None, self.id)
+        else:
+            mujoco.mj_jacBody(self.model, data, self._jacp, None, self.id)
+        return self._jacp
+
+    def evaluate(self, data: mujoco.MjData) -> PointState:
+        """Everything the barriers need at the current state (valid after ``mj_forward``)."""
+        m, nu = self.model, self._nu
+        p = self.position(data).copy()
+        J = self.jacobian(data)
+        mujoco.mj_jacDot(m, data, self._jacdot, None, p, self.body)
+        qvel = data.qvel
+        rhs = self._rhs
+        rhs[:nu] = self.actuators.B(data).T
+        c = rhs[nu]
+        np.subtract(data.qfrc_smooth, data.qfrc_actuator, out=c)
+        if self.actuators.has_bias:
+            c += self.actuators.c_act(data)
+        mujoco.mj_solveM(m, data, self._sol, rhs)
+        JMinv = self._sol @ J.T  # (nu + 1, 3): rows (M⁻¹B)ᵀJᵀ and (M⁻¹c)ᵀJᵀ
+        return PointState(
+            p=p,
+            v=J @ qvel,
+            jdot_qdot=self._jacdot @ qvel,
+            JMinvB=JMinv[:nu].T.copy(),
+            JMinvc=JMinv[nu].copy(),
+        )

@@ -1,0 +1,226 @@
+"""``CBFFilter``: the time-headway CBF-QP of Eq. 15, built from a MuJoCo model."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from mjcbf.errors import InvalidActionError, InvalidParameterError
+from mjcbf.safety.barriers import BarrierRow, Obstacle, check_obstacles
+from mjcbf.safety.dynamics import PointDynamics
+from mjcbf.safety.sampled import OnePeriodPrediction
+from mjcbf.safety.qp import (
+    QP,
+    OsqpQP,
+    QpsolversQP,
+    Solution,
+    build_qp,
+    project_halfspace,
+    project_halfspace_box,
+)
+
+Array = NDArray[np.float64]
+Alpha = float | Callable[[float], float]
+Bounds = str | tuple[Sequence[float], Sequence[float]] | None
+DISCRETIZATIONS = ("continuous", "sampled")
+
+
+class FilterResult(NamedTuple):
+    """What the filter did in one call.
+
+    Attributes:
+        u: Applied ctrl (always finite) [ctrl units]. Shape (nu,).
+        active: True when u differs from the nominal action.
+        h: min over obstacles of h̃ = V + τ_d V̇ (Eq. 8) at the call [m].
+        V: min over obstacles of the distance to the surface [m].
+        correction: ‖u − û‖ [ctrl units].
+        feasible: False when no u within the bounds satisfies every CBF row.
+        status: "nominal" (û already safe), "filtered", or "infeasible".
+        slack: max over rows of b − L u ≥ 0: how far the rows are missed [m/s].
+        solver: The solver that produced u.
+    """
+
+    u: Array
+    active: bool
+    h: float
+    V: float
+    correction: float
+    feasible: bool
+    status: str
+    slack: float
+    solver: str
+
+
+def _alpha_function(alpha: Alpha) -> Callable[[float], float]:
+    if callable(alpha):
+        return alpha
+    gain = float(alpha)
+    if not math.isfinite(gain) or gain <= 0.0:
+        raise InvalidParameterError(
+            f"alpha must be a gain > 0 [1/s] or an extended class-K callable, got {alpha!r}"
+        )
+    return lambda h: gain * h
+
+
+def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, Array] | None:
+    """Resolve ``bounds``: "auto" = the model's ctrlrange where ctrl is limited, None = unbounded,
+    or explicit (lo, hi) [ctrl units]."""
+    nu = model.nu
+    if bounds is None:
+        return None
+    if isinstance(bounds, str):
+        if bounds != "auto":
+            raise InvalidParameterError(
+                f"ctrl_bounds must be 'auto', None or (lo, hi), got {bounds!r}"
+            )
+        limited = model.actuator_ctrllimited.astype(bool)
+        if not np.any(limited):
+            return None
+        lo = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
+        hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
+        return lo.astype(np.float64), hi.astype(np.float64)
+    lo = np.asarray(bounds[0], dtype=np.float64).reshape(-1)
+    hi = np.asarray(bounds[1], dtype=np.float64).reshape(-1)
+    if lo.shape != (nu,) or hi.shape != (nu,) or np.any(lo > hi) or np.any(np.isnan(lo + hi)):
+        raise InvalidParameterError(
+            f"ctrl_bounds must be two arrays of shape ({nu},) with lo <= hi, got {bounds!r}"
+        )
+    return lo, hi
+
+
+class CBFFilter:
+    """Minimally change a nominal ctrl so that a point of the robot stays out of every obstacle.
+
+    Each obstacle gives one row ``L u + a + α(h̃) ≥ 0`` of the time-headway CBF (Eqs. 8-13);
+    the filter solves Eq. 15, ``min ‖u − û‖²`` over those rows and the ctrl bounds. One row is
+    solved exactly in closed form (a projection; with bounds, an exact 1-D search over its KKT
+    multiplier); several rows with OSQP (one problem, updated and warm-started), or with any
+    solver qpsolvers knows when ``solver`` names one.
+
+    Args:
+        model: MuJoCo model; its actuators must be affine in ctrl (refused otherwise).
+        obstacles: Sphere and HalfSpace keep-out regions.
+        point: Site or body whose position p is kept out.
+        time_headway: τ_d of Eq. 8 [s] (1.8 in the paper).
+        alpha: Gain γ of α(h̃) = γ h̃ [1/s], or an extended class-K callable.
+        ctrl_bounds: "auto" (the model's ctrlrange where limited), None, or (lo, hi).
+        solver: "auto" (closed form for one row, OSQP otherwise), "osqp", or a qpsolvers name.
+        discretization: "continuous" (the paper's condition dh̃/dt + α(h̃) ≥ 0 at the sample) or
+            "sampled" (h̃(x_{k+1}(u)) ≥ h̃ − T α(h̃) on MuJoCo's own prediction of the next
+            control period, see ``mjcbf.safety.sampled``).
+        period_steps: Physics steps per control period T (the env's frame skip), for "sampled".
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        obstacles: Sequence[Obstacle] | Obstacle,
+        point: str = "end_effector",
+        time_headway: float = 1.8,
+        alpha: Alpha = 1.0,
+        ctrl_bounds: Bounds = "auto",
+        solver: str = "auto",
+        discretization: str = "continuous",
+        period_steps: int = 1,
+    ) -> None:
+        self.model = model
+        self.obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
+        tau_d = float(time_headway)
+        if not math.isfinite(tau_d) or tau_d <= 0.0:
+            raise InvalidParameterError(
+                f"time_headway must be a finite number > 0 [s], got {time_headway!r}"
+            )
+        self.tau_d = tau_d
+        self.alpha = _alpha_function(alpha)
+        self.dynamics = PointDynamics(model, point)
+        self.bounds = resolve_ctrl_bounds(model, ctrl_bounds)
+        self.nu = model.nu
+        if discretization not in DISCRETIZATIONS:
+            raise InvalidParameterError(
+                f"discretization must be one of {', '.join(DISCRETIZATIONS)}, got {discretization!r}"
+            )
+        if int(period_steps) != period_steps or period_steps < 1:
+            raise InvalidParameterError(f"period_steps must be an integer >= 1, got {period_steps!r}")
+        self.discretization = discretization
+        self.period = float(model.opt.timestep) * int(period_steps)  # T [s]
+        self._prediction = (
+            OnePeriodPrediction(model, self.dynamics, self.obstacles, tau_d, int(period_steps))
+            if discretization == "sampled"
+            else None
+        )
+        m = len(self.obstacles)
+        self._closed_form = solver == "auto" and m == 1
+        if solver in ("auto", "osqp"):
+            self._qp_solver: OsqpQP | QpsolversQP = OsqpQP(self.nu, m, self.bounds is not None)
+        else:
+            self._qp_solver = QpsolversQP(solver)
+
+    def rows(self, data: mujoco.MjData) -> list[BarrierRow]:
+        """The barrier rows (L, a, h̃, V) at the current state (valid after ``mj_forward``)."""
+        state = self.dynamics.evaluate(data)
+        return [obstacle.row(state, self.tau_d) for obstacle in self.obstacles]
+
+    def build_qp(self, data: mujoco.MjData, u_nominal: Array) -> tuple[QP, list[BarrierRow]]:
+        """Eq. 15 at the current state, as values (nothing is solved)."""
+        rows = self.rows(data)
+        lo, hi = self.bounds if self.bounds is not None else (None, None)
+        if self._prediction is None:  # dh̃/dt + α(h̃) ≥ 0 (Eq. 6 with Eqs. 12-13)
+            L = np.array([row.L for row in rows])
+            b = np.array([-(row.a + self.alpha(row.h)) for row in rows])
+        else:  # h̃(x_{k+1}(u)) ≥ h̃ − T α(h̃), linearized at the clipped nominal
+            u_ref = u_nominal if lo is None or hi is None else np.clip(u_nominal, lo, hi)
+            h_next, L = self._prediction.linearize(data, u_ref)
+            target = np.array([row.h - self.period * self.alpha(row.h) for row in rows])
+            b = target - h_next + L @ u_ref
+        return build_qp(u_nominal, L, b, lo, hi), rows
+
+    def filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
+        """The safe ctrl closest to ``u_nominal``; ``data`` must be current (``mj_forward``)."""
+        u_hat = np.asarray(u_nominal, dtype=np.float64)
+        if u_hat.shape != (self.nu,) or not np.all(np.isfinite(u_hat)):
+            raise InvalidActionError(
+                f"u_nominal must be {self.nu} finite numbers, got {np.asarray(u_nominal)!r}"
+            )
+        qp, rows = self.build_qp(data, u_hat)
+        solution = self._solve(qp)
+        u = solution.u
+        correction = float(np.linalg.norm(u - u_hat))
+        active = correction > 0.0
+        if not solution.feasible:
+            status = "infeasible"
+        else:
+            status = "filtered" if active else "nominal"
+        return FilterResult(
+            u=u,
+            active=active,
+            h=min(row.h for row in rows),
+            V=min(row.V for row in rows),
+            correction=correction,
+            feasible=solution.feasible,
+            status=status,
+            slack=solution.slack,
+            solver=solution.solver,
+        )
+
+    def _solve(self, qp: QP) -> Solution:
+        if self._closed_form:
+            if qp.lo is None or qp.hi is None:
+                return project_halfspace(qp.u_nominal, qp.L[0], float(qp.b[0]))
+            return project_halfspace_box(qp.u_nominal, qp.L[0], float(qp.b[0]), qp.lo, qp.hi)
+        if _nominal_is_safe(qp):
+            return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
+        return self._qp_solver.solve(qp)
+
+
+def _nominal_is_safe(qp: QP) -> bool:
+    """û satisfies every row and lies within the bounds: the QP's answer is û itself."""
+    if not bool(np.all(qp.L @ qp.u_nominal >= qp.b)):
+        return False
+    if qp.lo is None or qp.hi is None:
+        return True
+    return bool(np.all((qp.u_nominal >= qp.lo) & (qp.u_nominal <= qp.hi)))

@@ -1,0 +1,250 @@
+"""The QP of Eq. 15 as values, and its solvers.
+
+    min_u ‖u − û‖²   s.t.   L_i u ≥ b_i := −(a_i + α(h̃_i))  for every barrier row,
+                            lo ≤ u ≤ hi                      where ctrl is limited.
+
+:func:`build_qp` stacks rows and bounds into a :class:`QP` that can be inspected without solving;
+:func:`project_halfspace` and :func:`project_halfspace_box` solve one row exactly; :class:`OsqpQP`
+keeps one ``osqp.OSQP`` problem, updated and warm-started each call, for several rows;
+:class:`QpsolversQP` hands the same problem to any solver that qpsolvers knows.
+When the rows cannot all hold, every solver returns its best effort and says so (``feasible``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import osqp
+from numpy.typing import NDArray
+from scipy import sparse
+
+from mjcbf.errors import UnknownNameError
+
+Array = NDArray[np.float64]
+
+NORM_EPS = 1e-12  # ‖L‖² below this counts as L = 0 (erratum 5): the row cannot be steered
+FEASIBILITY_TOL = 1e-7  # [m/s] a row holds when L u − b ≥ −FEASIBILITY_TOL
+SLACK_WEIGHT = 1e6  # weight ρ of the squared slack that relaxes infeasible rows
+
+
+class QP(NamedTuple):
+    """The filter's QP: rows ``L u ≥ b`` and bounds ``lo ≤ u ≤ hi`` (None when unbounded).
+
+    Attributes:
+        u_nominal: û. Shape (nu,).
+        L: Row coefficients. Shape (m, nu).
+        b: Row right-hand sides, b = −(a + α(h̃)). Shape (m,).
+        lo, hi: Ctrl bounds. Shape (nu,) or None.
+    """
+
+    u_nominal: Array
+    L: Array
+    b: Array
+    lo: Array | None
+    hi: Array | None
+
+
+class Solution(NamedTuple):
+    """A solver's answer: ``u`` (finite always), ``feasible``, ``slack`` = max(b − L u, 0)."""
+
+    u: Array
+    feasible: bool
+    slack: float
+    solver: str
+
+
+def build_qp(u_nominal: Array, L: Array, b: Array, lo: Array | None, hi: Array | None) -> QP:
+    """Stack the rows and bounds of Eq. 15 (pure: nothing is solved)."""
+    return QP(u_nominal=u_nominal, L=np.atleast_2d(L), b=np.atleast_1d(b), lo=lo, hi=hi)
+
+
+def row_slack(qp: QP, u: Array) -> float:
+    """How much the rows are violated at u: max(0, max_i b_i − L_i u)."""
+    if qp.b.size == 0:
+        return 0.0
+    return max(0.0, float(np.max(qp.b - qp.L @ u)))
+
+
+def _result(qp: QP, u: Array, solver: str) -> Solution:
+    slack = row_slack(qp, u)
+    return Solution(u=u, feasible=slack <= FEASIBILITY_TOL, slack=slack, solver=solver)
+
+
+def project_halfspace(u_nominal: Array, L: Array, b: float) -> Solution:
+    """Exact solution of one row, no bounds (Eq. 14 as a projection):
+    u = û + max(0, b − L û) Lᵀ/‖L‖². With ‖L‖ ≈ 0 (erratum 5) u = û, feasible iff b ≤ 0."""
+    gap = b - float(L @ u_nominal)
+    if gap <= 0.0:
+        return Solution(u=u_nominal, feasible=True, slack=0.0, solver="closed_form")
+    norm2 = float(L @ L)
+    if norm2 <= NORM_EPS:
+        return Solution(u=u_nominal, feasible=False, slack=gap, solver="closed_form")
+    return Solution(u=u_nominal + (gap / norm2) * L, feasible=True, slack=0.0, solver="closed_form")
+
+
+def project_halfspace_box(u_nominal: Array, L: Array, b: float, lo: Array, hi: Array) -> Solution:
+    """Exact solution of one row with box bounds.
+
+    By the KKT conditions the minimizer is ``u(λ) = clip(û + λ L, lo, hi)`` for the least λ ≥ 0
+    with ``L u(λ) ≥ b``; ``L u(λ)`` is piecewise linear and non-decreasing in λ, so λ is found
+    exactly between consecutive breakpoints. When even the box corner that maximizes L u misses b,
+    that corner is returned (the least violation) with ``feasible=False``.
+    """
+    u0 = np.clip(u_nominal, lo, hi)
+    if float(L @ u0) >= b:
+        return Solution(u=u0, feasible=True, slack=0.0, solver="closed_form_box")
+    steer = np.abs(L) > np.sqrt(NORM_EPS)
+    best = u0.copy()
+    best[steer] = np.where(L[steer] > 0.0, hi[steer], lo[steer])
+    best_value = float(L @ best)
+    if best_value < b:
+        return Solution(u=best, feasible=False, slack=b - best_value, solver="closed_form_box")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        crossings = np.concatenate([(hi - u_nominal)[steer] / L[steer], (lo - u_nominal)[steer] / L[steer]])
+    breaks = np.unique(crossings[crossings > 0.0])
+    lam_prev, value_prev, lam_star = 0.0, float(L @ u0), float(breaks[-1])
+    for lam in breaks:
+        value = float(L @ np.clip(u_nominal + lam * L, lo, hi))
+        if value >= b:  # L u(λ) is linear on [lam_prev, lam]: interpolate exactly
+            lam_star = lam_prev + (b - value_prev) * (lam - lam_prev) / (value - value_prev)
+            break
+        lam_prev, value_prev = float(lam), value
+    u = np.clip(u_nominal + lam_star * L, lo, hi)
+    return Solution(u=u, feasible=True, slack=max(0.0, b - float(L @ u)), solver="closed_form_box")
+
+
+_OSQP_SETTINGS = {
+    "verbose": False,
+    "eps_abs": 1e-10,
+    "eps_rel": 1e-10,
+    "polishing": True,
+    "warm_starting": True,
+    "max_iter": 20000,
+}
+_OSQP_INFEASIBLE = {
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
+}
+_INF = 1e30
+
+
+def _dense_csc(n_rows: int, n_cols: int) -> sparse.csc_matrix:
+    """A CSC matrix whose every entry is stored (so ``update(Ax=...)`` keeps its pattern)."""
+    indptr = np.arange(0, n_rows * (n_cols + 1), n_rows)
+    indices = np.tile(np.arange(n_rows), n_cols)
+    return sparse.csc_matrix((np.ones(n_rows * n_cols), indices, indptr), shape=(n_rows, n_cols))
+
+
+class OsqpQP:
+    """Several rows and/or bounds with one persistent ``osqp.OSQP`` problem per shape.
+
+    Variables x = u (hard problem) or x = (u, s) (relaxed problem, used only when the hard one is
+    primal infeasible: ``min ‖u − û‖² + ρ‖s‖²`` s.t. ``L u + s ≥ b``, ``s ≥ 0``, bounds).
+    The constraint matrix is dense: rows of L, then the identity of the bounds.
+    """
+
+    def __init__(self, nu: int, m: int, bounded: bool) -> None:
+        self.nu, self.m, self.bounded = nu, m, bounded
+        self._hard = self._setup(relaxed=False)
+        self._relaxed: osqp.OSQP | None = None
+
+    def _setup(self, relaxed: bool) -> osqp.OSQP:
+        nu, m = self.nu, self.m
+        nx = nu + (m if relaxed else 0)
+        n_rows = m + (nu if self.bounded else 0) + (m if relaxed else 0)
+        weights = np.concatenate([np.ones(nu), np.full(nx - nu, SLACK_WEIGHT)])
+        P = sparse.diags(weights, format="csc")
+        A = _dense_csc(n_rows, nx)
+        solver = osqp.OSQP()
+        solver.setup(
+            P=P, q=np.zeros(nx), A=A, l=np.full(n_rows, -_INF), u=np.full(n_rows, _INF),
+            **_OSQP_SETTINGS,
+        )
+        return solver
+
+    def _matrix(self, qp: QP, relaxed: bool) -> tuple[Array, Array, Array]:
+        nu, m = self.nu, self.m
+        blocks, lower, upper = [], [qp.b], [np.full(m, _INF)]
+        if relaxed:
+            blocks.append(np.hstack([qp.L, np.eye(m)]))
+        else:
+            blocks.append(qp.L)
+        if self.bounded:
+            assert qp.lo is not None and qp.hi is not None
+            eye = np.eye(nu, nu + (m if relaxed else 0))
+            blocks.append(eye)
+            lower.append(qp.lo)
+            upper.append(qp.hi)
+        if relaxed:
+            blocks.append(np.hstack([np.zeros((m, nu)), np.eye(m)]))
+            lower.append(np.zeros(m))
+            upper.append(np.full(m, _INF))
+        A = np.vstack(blocks)
+        return A.ravel(order="F"), np.concatenate(lower), np.concatenate(upper)
+
+    def solve(self, qp: QP) -> Solution:
+        Ax, lower, upper = self._matrix(qp, relaxed=False)
+        self._hard.update(q=-qp.u_nominal, l=lower, u=upper, Ax=Ax)
+        res = self._hard.solve()
+        status = res.info.status_val
+        if status not in _OSQP_INFEASIBLE and res.x is not None and np.all(np.isfinite(res.x)):
+            u = np.asarray(res.x[: self.nu], dtype=np.float64)
+            if qp.lo is not None and qp.hi is not None:
+                u = np.clip(u, qp.lo, qp.hi)
+            return _result(qp, u, "osqp")
+        if self._relaxed is None:
+            self._relaxed = self._setup(relaxed=True)
+        Ax, lower, upper = self._matrix(qp, relaxed=True)
+        q = np.concatenate([-qp.u_nominal, np.zeros(self.m)])
+        self._relaxed.update(q=q, l=lower, u=upper, Ax=Ax)
+        res = self._relaxed.solve()
+        if res.x is None or not np.all(np.isfinite(res.x)):
+            return _fallback(qp, "osqp")
+        u = np.asarray(res.x[: self.nu], dtype=np.float64)
+        if qp.lo is not None and qp.hi is not None:
+            u = np.clip(u, qp.lo, qp.hi)
+        sol = _result(qp, u, "osqp")
+        return sol._replace(feasible=False) if sol.slack > 0.0 else sol
+
+
+def _fallback(qp: QP, solver: str) -> Solution:
+    """Best effort when a solver returns nothing: û clipped to the bounds (always finite)."""
+    u = qp.u_nominal if qp.lo is None or qp.hi is None else np.clip(qp.u_nominal, qp.lo, qp.hi)
+    sol = _result(qp, np.array(u, dtype=np.float64), solver)
+    return sol._replace(feasible=False)
+
+
+class QpsolversQP:
+    """The same QP through ``qpsolvers.solve_qp`` with a named solver (rebuilt each call)."""
+
+    def __init__(self, name: str) -> None:
+        import qpsolvers
+
+        if name not in qpsolvers.available_solvers:
+            raise UnknownNameError(
+                f"unknown or uninstalled QP solver {name!r}; available: "
+                f"{', '.join(['auto', *sorted(qpsolvers.available_solvers)])}"
+            )
+        self.name = name
+        self._solve_qp = qpsolvers.solve_qp
+
+    def solve(self, qp: QP) -> Solution:
+        nu, m = qp.u_nominal.shape[0], qp.b.shape[0]
+        x = self._solve_qp(
+            np.eye(nu), -qp.u_nominal, -qp.L, -qp.b, lb=qp.lo, ub=qp.hi, solver=self.name
+        )
+        if x is not None and np.all(np.isfinite(x)):
+            sol = _result(qp, np.asarray(x, dtype=np.float64), self.name)
+            if sol.feasible:
+                return sol
+        P = np.diag(np.concatenate([np.ones(nu), np.full(m, SLACK_WEIGHT)]))
+        q = np.concatenate([-qp.u_nominal, np.zeros(m)])
+        G = -np.hstack([qp.L, np.eye(m)])
+        lb = np.concatenate([qp.lo if qp.lo is not None else np.full(nu, -np.inf), np.zeros(m)])
+        ub = np.concatenate([qp.hi if qp.hi is not None else np.full(nu, np.inf), np.full(m, np.inf)])
+        x = self._solve_qp(P, q, G, -qp.b, lb=lb, ub=ub, solver=self.name)
+        if x is None or not np.all(np.isfinite(x)):
+            return _fallback(qp, self.name)
+        sol = _result(qp, np.asarray(x[:nu], dtype=np.float64), self.name)
+        return sol._replace(feasible=sol.slack <= FEASIBILITY_TOL)

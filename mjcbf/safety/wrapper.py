@@ -1,0 +1,144 @@
+"""``SafeActionWrapper``: the CBF filter as a Gymnasium action wrapper for any MuJoCo env."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from mjcbf.errors import InvalidActionError, UnsupportedModelError
+from mjcbf.safety.barriers import Obstacle
+from mjcbf.safety.filter import Alpha, Bounds, CBFFilter, FilterResult
+from mjcbf.safety.monitor import SafetyMonitor
+
+Array = NDArray[np.float64]
+
+
+class SafeActionWrapper(gym.ActionWrapper):  # type: ignore[type-arg]
+    """Filter every action through :class:`CBFFilter` before the wrapped MuJoCo env applies it.
+
+    The env's action must be its ``data.ctrl`` (as in Gymnasium's MuJoCo envs and ours). Each
+    ``step``: check the action (shape, finite) before anything is simulated, clip it to the
+    action space, ``mj_forward`` the current state, filter, step. ``info["cbf"]`` holds ``h``,
+    ``V`` (min over obstacles), ``active``, ``correction``, ``feasible``, ``status``,
+    ``nominal_action``; ``info["cost"]`` is 1.0 if V < 0 after any physics step of this env step
+    (V recomputed from qpos, Safety-Gymnasium's convention), else 0.0.
+
+    Args:
+        env: A Gymnasium env whose ``unwrapped`` has MuJoCo ``model`` and ``data``, Box actions.
+        obstacles: Sphere/HalfSpace keep-out regions.
+        point, time_headway, alpha, ctrl_bounds, solver: as for :class:`CBFFilter`.
+        discretization: "sampled" (default: the condition on MuJoCo's prediction of the next
+            control period, the env's ``frame_skip`` physics steps) or "continuous" (the paper's
+            condition at the sample only, which lets h̃ drift between samples).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,  # type: ignore[type-arg]
+        obstacles: Sequence[Obstacle] | Obstacle,
+        point: str = "end_effector",
+        time_headway: float = 1.8,
+        alpha: Alpha = 1.0,
+        ctrl_bounds: Bounds = "auto",
+        solver: str = "auto",
+        discretization: str = "sampled",
+    ) -> None:
+        if not isinstance(env.action_space, spaces.Box):
+            raise TypeError(
+                "SafeActionWrapper needs a Box action space (continuous ctrl), got "
+                f"{type(env.action_space).__name__}: {env.action_space}"
+            )
+        base = env.unwrapped
+        model, data = getattr(base, "model", None), getattr(base, "data", None)
+        if not isinstance(model, mujoco.MjModel) or not isinstance(data, mujoco.MjData):
+            raise TypeError(
+                "SafeActionWrapper needs a MuJoCo env (env.unwrapped.model: mujoco.MjModel, "
+                f"env.unwrapped.data: mujoco.MjData), got {type(base).__name__} with model of "
+                f"type {type(model).__name__} and data of type {type(data).__name__}"
+            )
+        if env.action_space.shape != (model.nu,):
+            raise UnsupportedModelError(
+                f"the action must be the model's ctrl: action space shape {env.action_space.shape} "
+                f"!= ({model.nu},) actuators"
+            )
+        super().__init__(env)
+        self.model, self.data = model, data
+        self.cbf = CBFFilter(
+            model,
+            obstacles,
+            point=point,
+            time_headway=time_headway,
+            alpha=alpha,
+            ctrl_bounds=ctrl_bounds,
+            solver=solver,
+            discretization=discretization,
+            period_steps=int(getattr(base, "frame_skip", 1)),
+        )
+        self.monitor = SafetyMonitor(model, self.cbf.obstacles, point)
+        self.last_result: FilterResult | None = None
+        self._step_min_V = np.inf
+        self._watch_physics_steps(base)
+
+    def _watch_physics_steps(self, base: Any) -> None:
+        """Measure V after every physics step of Gymnasium's ``MujocoEnv`` (frame skip > 1)."""
+        step_sim: Callable[[Any, int], None] | None = getattr(base, "_step_mujoco_simulation", None)
+        if step_sim is None:
+            return
+
+        def stepped(ctrl: Any, n_frames: int) -> None:
+            for _ in range(n_frames):
+                step_sim(ctrl, 1)
+                self._step_min_V = min(self._step_min_V, self.monitor.distance(self.data))
+
+        base._step_mujoco_simulation = stepped
+        self._watching = True
+
+    def check_action(self, action: Any) -> Array:
+        """The action as float64 of the right shape and finite, else ``InvalidActionError``."""
+        try:
+            arr = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise InvalidActionError(f"action must be numeric, got {action!r}") from err
+        shape = self.action_space.shape
+        if arr.shape != shape:
+            raise InvalidActionError(f"action must have shape {shape}, got shape {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise InvalidActionError(f"action must be finite (no NaN or inf), got {arr.tolist()}")
+        return arr
+
+    def action(self, action: Any) -> Array:
+        """Filter ``action`` at the env's current state (clipped to the action space first)."""
+        space = self.action_space
+        assert isinstance(space, spaces.Box)
+        nominal = np.clip(self.check_action(action), space.low, space.high)
+        mujoco.mj_forward(self.model, self.data)
+        self.last_result = self.cbf.filter(self.data, nominal)
+        return self.last_result.u
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        nominal = self.check_action(action)
+        self._step_min_V = np.inf
+        obs, reward, terminated, truncated, info = self.env.step(self.action(nominal))
+        if not getattr(self, "_watching", False):
+            self._step_min_V = self.monitor.distance(self.data)
+        result = self.last_result
+        assert result is not None
+        info = dict(info)
+        info["cbf"] = {
+            "h": result.h,
+            "V": result.V,
+            "active": result.active,
+            "correction": result.correction,
+            "feasible": result.feasible,
+            "status": result.status,
+            "slack": result.slack,
+            "nominal_action": nominal,
+        }
+        info["cost"] = 1.0 if self._step_min_V < 0.0 else 0.0
+        return obs, reward, terminated, truncated, info
