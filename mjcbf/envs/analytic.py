@@ -26,9 +26,7 @@ def elbow_position_as_printed(q: Array, l1: float) -> Array:
 def forward_kinematics(q: Array, l1: float, l2: float) -> Array:
     """End-effector position y(q) of Eq. 19 [m]. Shape (2,)."""
     q12 = q[0] + q[1]
-    return np.array(
-        [l1 * np.cos(q[0]) + l2 * np.cos(q12), l1 * np.sin(q[0]) + l2 * np.sin(q12)]
-    )
+    return np.array([l1 * np.cos(q[0]) + l2 * np.cos(q12), l1 * np.sin(q[0]) + l2 * np.sin(q12)])
 
 
 def jacobian(q: Array, l1: float, l2: float) -> Array:

@@ -19,6 +19,10 @@ _DEFAULT_SIZE = 640, 480
 _OBS_DIM = 13  # cos q (2), sin q (2), q̇ (2), r (2), end effector (2), obstacle centre (2), radius
 _RESET_MARGIN = 0.05  # [m] a sampled start keeps at least this distance from the obstacle surface
 _MAX_RESET_TRIES = 1000
+_RESET_SPEED = 0.1  # [rad/s] plain resets draw q̇ uniformly in [-0.1, 0.1]^2
+_RESET_HEADWAY = 1.8  # [s] plain resets keep V − τ ‖ṗ‖ ≥ margin: h̃ ≥ margin for any τ_d ≤ 1.8 s
+_MAX_SPEED = 1e4  # [rad/s] observation bound on q̇ (far beyond what the torque scale reaches)
+_MAX_COORD = 1e3  # [m] observation bound on the obstacle's centre and radius
 
 Array = NDArray[np.float64]
 
@@ -43,7 +47,7 @@ class TwoLinkArmEnv(MujocoEnv):
     the step) and ``cost`` (1.0 if V < 0 after any physics step of this env step, else 0.0).
 
     ``reset(options={"scenario": "paper"})`` (or ``"paper-vertical"``) starts the exact set-up of
-    Sec. 5.1; a plain reset samples q with the tip outside the obstacle, q̇ = 0, a random reference
+    Sec. 5.1; a plain reset samples q and a small q̇ with h̃ ≥ 0.05 m for any τ_d ≤ 1.8 s, a random reference
     and, with ``randomize_obstacle=True``, a random obstacle. All of it is deterministic given the seed.
     """
 
@@ -103,7 +107,7 @@ class TwoLinkArmEnv(MujocoEnv):
             self,
             str(asset),
             int(frame_skip),
-            observation_space=spaces.Box(-np.inf, np.inf, shape=(_OBS_DIM,), dtype=np.float64),
+            observation_space=self._observation_space(),
             render_mode=render_mode,
             width=width,
             height=height,
@@ -114,6 +118,16 @@ class TwoLinkArmEnv(MujocoEnv):
         self._obstacle_geom = self.model.geom("obstacle_geom").id
         self._ref1_mocap = int(self.model.body("reference_link1").mocapid[0])
         self._ref2_mocap = int(self.model.body("reference_link2").mocapid[0])
+
+    def _observation_space(self) -> spaces.Box:
+        reach = self.params.l1 + self.params.l2
+        high = np.array(
+            [1, 1, 1, 1, _MAX_SPEED, _MAX_SPEED, np.pi, np.pi, reach, reach] + [_MAX_COORD] * 3,
+            dtype=np.float64,
+        )
+        low = -high
+        low[-1] = 0.0
+        return spaces.Box(low, high, shape=(_OBS_DIM,), dtype=np.float64)
 
     # --- MujocoEnv hooks -------------------------------------------------------------------
     def _initialize_simulation(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
@@ -236,9 +250,14 @@ class TwoLinkArmEnv(MujocoEnv):
         self.model.geom_size[self._obstacle_geom, 0] = self.obstacle_radius
 
     def _sample_safe_start(self) -> None:
+        jacp = np.zeros((3, self.model.nv))
         for _ in range(_MAX_RESET_TRIES):
-            self.set_state(self.np_random.uniform(-np.pi, np.pi, size=2), np.zeros(2))
-            if self.surface_distance() >= _RESET_MARGIN:
+            q = self.np_random.uniform(-np.pi, np.pi, size=2)
+            qd = self.np_random.uniform(-_RESET_SPEED, _RESET_SPEED, size=2)
+            self.set_state(q, qd)
+            mujoco.mj_jacSite(self.model, self.data, jacp, None, self._site_id)
+            speed = float(np.linalg.norm(jacp @ qd))
+            if self.surface_distance() - _RESET_HEADWAY * speed >= _RESET_MARGIN:
                 return
         raise InvalidParameterError(
             "could not sample a start outside the obstacle: the obstacle covers the workspace "

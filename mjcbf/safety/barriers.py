@@ -163,7 +163,9 @@ def check_obstacles(obstacles: Sequence[Obstacle]) -> tuple[Obstacle, ...]:
         return (obstacles,)
     items = tuple(obstacles)
     if not items:
-        raise InvalidParameterError("obstacles must hold at least one Sphere or HalfSpace, got none")
+        raise InvalidParameterError(
+            "obstacles must hold at least one Sphere or HalfSpace, got none"
+        )
     for item in items:
         if not isinstance(item, (Sphere, HalfSpace)):
             raise InvalidParameterError(

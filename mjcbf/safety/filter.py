@@ -13,8 +13,9 @@ from numpy.typing import NDArray
 from mjcbf.errors import InvalidActionError, InvalidParameterError
 from mjcbf.safety.barriers import BarrierRow, Obstacle, check_obstacles
 from mjcbf.safety.dynamics import PointDynamics
-from mjcbf.safety.sampled import OnePeriodPrediction
+from mjcbf.safety.sampled import LINEARIZATION_MARGIN, OnePeriodPrediction
 from mjcbf.safety.qp import (
+    FEASIBILITY_TOL,
     QP,
     OsqpQP,
     QpsolversQP,
@@ -22,12 +23,14 @@ from mjcbf.safety.qp import (
     build_qp,
     project_halfspace,
     project_halfspace_box,
+    row_slack,
 )
 
 Array = NDArray[np.float64]
 Alpha = float | Callable[[float], float]
 Bounds = str | tuple[Sequence[float], Sequence[float]] | None
 DISCRETIZATIONS = ("continuous", "sampled")
+_RELINEARIZE = 1e-4  # [ctrl units] re-linearize the sampled-data row when u moved further
 
 
 class FilterResult(NamedTuple):
@@ -145,7 +148,9 @@ class CBFFilter:
                 f"discretization must be one of {', '.join(DISCRETIZATIONS)}, got {discretization!r}"
             )
         if int(period_steps) != period_steps or period_steps < 1:
-            raise InvalidParameterError(f"period_steps must be an integer >= 1, got {period_steps!r}")
+            raise InvalidParameterError(
+                f"period_steps must be an integer >= 1, got {period_steps!r}"
+            )
         self.discretization = discretization
         self.period = float(model.opt.timestep) * int(period_steps)  # T [s]
         self._prediction = (
@@ -154,29 +159,43 @@ class CBFFilter:
             else None
         )
         m = len(self.obstacles)
-        self._closed_form = solver == "auto" and m == 1
+        self._closed_form = solver == "auto"
+        self._full_solver: OsqpQP | None = None
+        self._last_u: Array | None = None
         if solver in ("auto", "osqp"):
             self._qp_solver: OsqpQP | QpsolversQP = OsqpQP(self.nu, m, self.bounds is not None)
         else:
             self._qp_solver = QpsolversQP(solver)
+
+    def reset(self) -> None:
+        """Forget the previous answer (call at the start of an episode)."""
+        self._last_u = None
 
     def rows(self, data: mujoco.MjData) -> list[BarrierRow]:
         """The barrier rows (L, a, h̃, V) at the current state (valid after ``mj_forward``)."""
         state = self.dynamics.evaluate(data)
         return [obstacle.row(state, self.tau_d) for obstacle in self.obstacles]
 
-    def build_qp(self, data: mujoco.MjData, u_nominal: Array) -> tuple[QP, list[BarrierRow]]:
-        """Eq. 15 at the current state, as values (nothing is solved)."""
+    def build_qp(
+        self, data: mujoco.MjData, u_nominal: Array, u_ref: Array | None = None
+    ) -> tuple[QP, list[BarrierRow]]:
+        """Eq. 15 at the current state, as values (nothing is solved).
+
+        Continuous: one row per obstacle. Sampled: the h̃ rows first (one per obstacle), then the
+        V rows of every physics step of the period (see ``mjcbf.safety.sampled``), all linearized
+        at ``u_ref`` (default: û clipped to the bounds).
+        """
         rows = self.rows(data)
         lo, hi = self.bounds if self.bounds is not None else (None, None)
         if self._prediction is None:  # dh̃/dt + α(h̃) ≥ 0 (Eq. 6 with Eqs. 12-13)
             L = np.array([row.L for row in rows])
             b = np.array([-(row.a + self.alpha(row.h)) for row in rows])
-        else:  # h̃(x_{k+1}(u)) ≥ h̃ − T α(h̃), linearized at the clipped nominal
-            u_ref = u_nominal if lo is None or hi is None else np.clip(u_nominal, lo, hi)
-            h_next, L = self._prediction.linearize(data, u_ref)
-            target = np.array([row.h - self.period * self.alpha(row.h) for row in rows])
-            b = target - h_next + L @ u_ref
+            return build_qp(u_nominal, L, b, lo, hi), rows
+        u_ref = self._clip(u_nominal) if u_ref is None else u_ref
+        pred = self._prediction.linearize(data, u_ref)
+        target = np.array([row.h - self.period * self.alpha(row.h) for row in rows])
+        L = np.vstack([pred.dh_du, pred.dV_du])
+        b = np.concatenate([target - pred.h, -pred.V]) + LINEARIZATION_MARGIN + L @ u_ref
         return build_qp(u_nominal, L, b, lo, hi), rows
 
     def filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
@@ -186,9 +205,18 @@ class CBFFilter:
             raise InvalidActionError(
                 f"u_nominal must be {self.nu} finite numbers, got {np.asarray(u_nominal)!r}"
             )
-        qp, rows = self.build_qp(data, u_hat)
+        # Sampled-data rows are linearized where the answer is expected: at the previous answer
+        # (the filter's answer moves little between control periods), else at û clipped.
+        u_ref = self._clip(u_hat) if self._last_u is None else self._last_u
+        qp, rows = self.build_qp(data, u_hat, u_ref)
         solution = self._solve(qp)
+        if self._prediction is not None and np.max(np.abs(solution.u - u_ref)) > _RELINEARIZE:
+            # The one-period map is affine in u only to first order: re-linearize once at the
+            # answer, so that what remains is quadratic in the (small) change of the answer.
+            qp, rows = self.build_qp(data, u_hat, solution.u)
+            solution = self._solve(qp)
         u = solution.u
+        self._last_u = u if self._prediction is not None else None
         correction = float(np.linalg.norm(u - u_hat))
         active = correction > 0.0
         if not solution.feasible:
@@ -207,14 +235,32 @@ class CBFFilter:
             solver=solution.solver,
         )
 
+    def _clip(self, u: Array) -> Array:
+        """u clipped to the ctrl bounds (u itself when unbounded)."""
+        return u if self.bounds is None else np.clip(u, *self.bounds)
+
     def _solve(self, qp: QP) -> Solution:
-        if self._closed_form:
+        """Solve with the primary rows (one per obstacle) first; add the others only when the
+        answer misses them: an answer of the relaxed problem that meets every row is optimal."""
+        m = len(self.obstacles)
+        primary = qp._replace(L=qp.L[:m], b=qp.b[:m])
+        solution = self._solve_rows(primary, self._qp_solver)
+        if qp.b.size == m or row_slack(qp, solution.u) <= 0.0:
+            return solution
+        if isinstance(self._qp_solver, QpsolversQP):
+            return self._solve_rows(qp, self._qp_solver)
+        if self._full_solver is None:
+            self._full_solver = OsqpQP(self.nu, qp.b.size, self.bounds is not None)
+        return self._solve_rows(qp, self._full_solver)
+
+    def _solve_rows(self, qp: QP, solver: OsqpQP | QpsolversQP) -> Solution:
+        if _nominal_is_safe(qp):
+            return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
+        if self._closed_form and qp.b.size == 1:
             if qp.lo is None or qp.hi is None:
                 return project_halfspace(qp.u_nominal, qp.L[0], float(qp.b[0]))
             return project_halfspace_box(qp.u_nominal, qp.L[0], float(qp.b[0]), qp.lo, qp.hi)
-        if _nominal_is_safe(qp):
-            return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
-        return self._qp_solver.solve(qp)
+        return solver.solve(qp)
 
 
 def _nominal_is_safe(qp: QP) -> bool:

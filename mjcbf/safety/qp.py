@@ -101,7 +101,9 @@ def project_halfspace_box(u_nominal: Array, L: Array, b: float, lo: Array, hi: A
     if best_value < b:
         return Solution(u=best, feasible=False, slack=b - best_value, solver="closed_form_box")
     with np.errstate(divide="ignore", invalid="ignore"):
-        crossings = np.concatenate([(hi - u_nominal)[steer] / L[steer], (lo - u_nominal)[steer] / L[steer]])
+        crossings = np.concatenate(
+            [(hi - u_nominal)[steer] / L[steer], (lo - u_nominal)[steer] / L[steer]]
+        )
     breaks = np.unique(crossings[crossings > 0.0])
     lam_prev, value_prev, lam_star = 0.0, float(L @ u0), float(breaks[-1])
     for lam in breaks:
@@ -158,7 +160,11 @@ class OsqpQP:
         A = _dense_csc(n_rows, nx)
         solver = osqp.OSQP()
         solver.setup(
-            P=P, q=np.zeros(nx), A=A, l=np.full(n_rows, -_INF), u=np.full(n_rows, _INF),
+            P=P,
+            q=np.zeros(nx),
+            A=A,
+            l=np.full(n_rows, -_INF),
+            u=np.full(n_rows, _INF),
             **_OSQP_SETTINGS,
         )
         return solver
@@ -184,9 +190,18 @@ class OsqpQP:
         return A.ravel(order="F"), np.concatenate(lower), np.concatenate(upper)
 
     def solve(self, qp: QP) -> Solution:
+        """Solve with every row scaled to unit norm (same feasible set, better conditioned: the
+        sampled-data V rows are ~1e-5 the size of the h̃ rows); slack is in the rows' own units."""
+        norms = np.linalg.norm(qp.L, axis=1)
+        scale = 1.0 / np.where(norms > np.sqrt(NORM_EPS), norms, 1.0)
+        scaled = qp._replace(L=qp.L * scale[:, None], b=qp.b * scale)
+        sol = self._solve_scaled(scaled)
+        return _result(qp, sol.u, sol.solver)._replace(feasible=sol.feasible)
+
+    def _solve_scaled(self, qp: QP) -> Solution:
         Ax, lower, upper = self._matrix(qp, relaxed=False)
         self._hard.update(q=-qp.u_nominal, l=lower, u=upper, Ax=Ax)
-        res = self._hard.solve()
+        res = self._hard.solve(raise_error=False)
         status = res.info.status_val
         if status not in _OSQP_INFEASIBLE and res.x is not None and np.all(np.isfinite(res.x)):
             u = np.asarray(res.x[: self.nu], dtype=np.float64)
@@ -198,7 +213,7 @@ class OsqpQP:
         Ax, lower, upper = self._matrix(qp, relaxed=True)
         q = np.concatenate([-qp.u_nominal, np.zeros(self.m)])
         self._relaxed.update(q=q, l=lower, u=upper, Ax=Ax)
-        res = self._relaxed.solve()
+        res = self._relaxed.solve(raise_error=False)
         if res.x is None or not np.all(np.isfinite(res.x)):
             return _fallback(qp, "osqp")
         u = np.asarray(res.x[: self.nu], dtype=np.float64)
@@ -242,7 +257,9 @@ class QpsolversQP:
         q = np.concatenate([-qp.u_nominal, np.zeros(m)])
         G = -np.hstack([qp.L, np.eye(m)])
         lb = np.concatenate([qp.lo if qp.lo is not None else np.full(nu, -np.inf), np.zeros(m)])
-        ub = np.concatenate([qp.hi if qp.hi is not None else np.full(nu, np.inf), np.full(m, np.inf)])
+        ub = np.concatenate(
+            [qp.hi if qp.hi is not None else np.full(nu, np.inf), np.full(m, np.inf)]
+        )
         x = self._solve_qp(P, q, G, -qp.b, lb=lb, ub=ub, solver=self.name)
         if x is None or not np.all(np.isfinite(x)):
             return _fallback(qp, self.name)

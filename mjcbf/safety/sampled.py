@@ -1,21 +1,25 @@
-"""Sampled-data correction: the CBF condition imposed on the state MuJoCo will actually reach.
+"""Sampled-data correction: the CBF condition imposed on the states MuJoCo will actually reach.
 
 A continuous-time CBF holds ``dh̃/dt + α(h̃) ≥ 0`` at the sampling instants only; with the action
-held for the control period T and the state moving, h̃ drifts between samples (measured: −0.4 mm
-of penetration in ``paper-vertical`` with a plain continuous-time filter at 1 ms). The
-discrete-time counterpart of the same condition is
+held for the control period T = N physics steps and the state moving, h̃ drifts between samples
+(measured: −0.4 mm of penetration in ``paper-vertical`` with the plain continuous-time filter at
+1 ms). The discrete-time counterpart of the same condition, on MuJoCo's own integrator, is
 
-    h̃(x_{k+1}(u)) ≥ h̃(x_k) − T α(h̃(x_k)),
+    h̃(x_{k+N}(u)) ≥ h̃(x_k) − T α(h̃(x_k))          (one row per obstacle)
+    V(x_{k+j}(u)) ≥ ε_lin,  j = 1..N                 (the distance after every physics step)
 
-where x_{k+1}(u) is the state after one control period of MuJoCo's own integrator with ctrl u held.
-x_{k+1}(u) is smooth in u and, for the short periods here, affine to high accuracy; its
-derivative is taken by finite differences around a reference ctrl on a scratch ``MjData``, which
-gives one linear row ``G u ≥ b`` per obstacle, the same shape as the continuous-time row.
+where x_{k+j}(u) is the state after j physics steps with ctrl u held. The second set is needed
+because h̃ ≥ 0 at the samples bounds V only up to O(T² p̈): without it V settles a fraction of a
+micrometre inside the obstacle when the arm rests on the boundary (measured: −0.15 µm).
+x_{k+j}(u) is smooth in u and affine to second order; its derivative is taken by finite
+differences around a reference ctrl on a scratch ``MjData``: every row is linear in u, ``G u ≥ b``,
+the same shape as the continuous-time rows. ε_lin covers what the linearization leaves out.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -25,18 +29,38 @@ from mjcbf.safety.barriers import Obstacle
 from mjcbf.safety.dynamics import PointDynamics
 
 Array = NDArray[np.float64]
-_FD_STEP = 1e-3  # finite-difference step in ctrl, relative to the ctrl scale (range or 1)
+FD_STEP = 1e-6  # finite-difference step in ctrl, relative to the ctrl range (or 1 if unlimited)
+# ε_lin [m]. The linearization error is at most C Δu² with C = 1.2e-4 m (h̃) and 1.7e-8 m (V)
+# per ctrl² (measured, tests/test_filter.py); the filter re-linearizes whenever its answer moves by
+# more than 1e-4, so what is left is below 1.2e-4 x (1e-4)² ≈ 1e-12 m, well inside ε_lin.
+LINEARIZATION_MARGIN = 1e-9
+
+
+class Prediction(NamedTuple):
+    """The next control period, affine in u around ``u_ref``.
+
+    Attributes:
+        h: h̃ of each obstacle at the end of the period, at u_ref [m]. Shape (m,).
+        dh_du: ∂h/∂u. Shape (m, nu).
+        V: V of each obstacle after each physics step, at u_ref [m]. Shape (N·m,), step-major.
+        dV_du: ∂V/∂u. Shape (N·m, nu).
+    """
+
+    h: Array
+    dh_du: Array
+    V: Array
+    dV_du: Array
 
 
 class OnePeriodPrediction:
-    """h̃ of every obstacle after ``n_steps`` physics steps with ctrl u held, affine in u.
+    """Predict h̃ and V over one control period of ``n_steps`` physics steps with u held.
 
     Args:
         model: The MuJoCo model (its integrator and timestep are the ones predicted).
-        dynamics: The point whose h̃ is predicted.
+        dynamics: The point whose h̃ and V are predicted.
         obstacles: The keep-out regions.
         tau_d: Time headway [s].
-        n_steps: Physics steps per control period.
+        n_steps: Physics steps per control period N.
     """
 
     def __init__(
@@ -50,31 +74,42 @@ class OnePeriodPrediction:
         self.model, self.dynamics, self.obstacles = model, dynamics, tuple(obstacles)
         self.tau_d, self.n_steps = tau_d, int(n_steps)
         self._scratch = mujoco.MjData(model)
+        self._spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)  # everything mj_step reads
+        self._state = np.zeros(mujoco.mj_stateSize(model, self._spec))
         limited = model.actuator_ctrllimited.astype(bool)
         span = np.where(limited, np.diff(model.actuator_ctrlrange, axis=1)[:, 0], 1.0)
-        self._eps = _FD_STEP * np.where(span > 0.0, span, 1.0)
+        self._eps = FD_STEP * np.where(span > 0.0, span, 1.0)
         self._hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
 
-    def _h_after(self, data: mujoco.MjData, u: Array) -> Array:
-        """h̃_i(x_{k+1}(u)) for every obstacle i, by stepping a copy of ``data``."""
+    def _simulate(self, u: Array) -> tuple[Array, Array]:
+        """(h̃ at the period's end (m,), V after each physics step (N·m,)) from the state saved
+        by ``linearize``, with ctrl u held."""
         m, s = self.model, self._scratch
-        mujoco.mj_copyData(s, m, data)
+        mujoco.mj_setState(m, s, self._state, self._spec)
         s.ctrl[:] = u
-        mujoco.mj_step(m, s, self.n_steps)
-        mujoco.mj_kinematics(m, s)
+        distances = []
+        for _ in range(self.n_steps):
+            mujoco.mj_step(m, s)
+            mujoco.mj_kinematics(m, s)
+            p = self.dynamics.position(s)
+            distances.extend(o.distance(p) for o in self.obstacles)
         mujoco.mj_comPos(m, s)
         p = self.dynamics.position(s)
         v = self.dynamics.jacobian(s) @ s.qvel
-        return np.array([o.headway(p, v, self.tau_d) for o in self.obstacles])
+        h = np.array([o.headway(p, v, self.tau_d) for o in self.obstacles])
+        return h, np.array(distances)
 
-    def linearize(self, data: mujoco.MjData, u_ref: Array) -> tuple[Array, Array]:
-        """(h0, G) with h̃(x_{k+1}(u)) ≈ h0 + G (u − u_ref). Shapes (m,), (m, nu)."""
-        h0 = self._h_after(data, u_ref)
-        G = np.zeros((len(self.obstacles), self.model.nu))
-        for i in range(self.model.nu):
+    def linearize(self, data: mujoco.MjData, u_ref: Array) -> Prediction:
+        """The prediction at ``u_ref`` and its one-sided finite-difference derivative in u."""
+        mujoco.mj_getState(self.model, data, self._state, self._spec)
+        h0, V0 = self._simulate(u_ref)
+        nu = self.model.nu
+        dh, dV = np.zeros((h0.size, nu)), np.zeros((V0.size, nu))
+        for i in range(nu):
             step = self._eps[i] if u_ref[i] + self._eps[i] <= self._hi[i] else -self._eps[i]
             u = u_ref.copy()
             u[i] += step
-            G[:, i] = (self._h_after(data, u) - h0) / step
-        return h0, G
-
+            h, V = self._simulate(u)
+            dh[:, i] = (h - h0) / step
+            dV[:, i] = (V - V0) / step
+        return Prediction(h=h0, dh_du=dh, V=V0, dV_du=dV)

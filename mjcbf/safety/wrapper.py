@@ -99,6 +99,12 @@ class SafeActionWrapper(gym.ActionWrapper):  # type: ignore[type-arg]
         base._step_mujoco_simulation = stepped
         self._watching = True
 
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        """Reset the env and the filter's memory of its previous answer."""
+        self.cbf.reset()
+        self.last_result = None
+        return self.env.reset(**kwargs)
+
     def check_action(self, action: Any) -> Array:
         """The action as float64 of the right shape and finite, else ``InvalidActionError``."""
         try:

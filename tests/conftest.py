@@ -1,0 +1,57 @@
+"""Shared fixtures: the paper's arm, a 3-link chain with damping and gravity, random states."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from mjcbf.envs.model import ArmParameters, build_model
+
+# A 3-link spatial chain: joint damping, armature, gravity, motor + position actuators, a site.
+CHAIN_XML = """
+<mujoco model="chain3">
+  <option timestep="0.001" integrator="RK4" gravity="0 0 -9.81"><flag contact="disable"/></option>
+  <default><joint damping="0.3" armature="0.01"/><geom contype="0" conaffinity="0"/></default>
+  <worldbody>
+    <body name="a" pos="0 0 0.5">
+      <joint name="j1" type="hinge" axis="0 0 1"/>
+      <geom name="ga" type="capsule" fromto="0 0 0 0.4 0 0" size="0.03" mass="1.2"/>
+      <body name="b" pos="0.4 0 0">
+        <joint name="j2" type="hinge" axis="0 1 0"/>
+        <geom name="gb" type="capsule" fromto="0 0 0 0.35 0 0" size="0.03" mass="0.8"/>
+        <body name="c" pos="0.35 0 0">
+          <joint name="j3" type="hinge" axis="0 1 0"/>
+          <geom name="gc" type="capsule" fromto="0 0 0 0.3 0 0" size="0.03" mass="0.5"/>
+          <site name="tip" pos="0.3 0 0"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="m1" joint="j1" gear="20"/>
+    <motor name="m2" joint="j2" gear="30"/>
+    <position name="p3" joint="j3" kp="15" kv="1"/>
+  </actuator>
+</mujoco>
+"""
+
+
+@pytest.fixture
+def arm_model() -> mujoco.MjModel:
+    return build_model(ArmParameters())
+
+
+@pytest.fixture(params=[0.0, 9.81], ids=["g0", "g9.81"])
+def arm_params(request: pytest.FixtureRequest) -> ArmParameters:
+    return ArmParameters(gravity=request.param)
+
+
+@pytest.fixture
+def chain_model() -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(CHAIN_XML)
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)

@@ -1,0 +1,151 @@
+"""CBFFilter: the CBF row holds after filtering, several obstacles, bounds, infeasibility."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mjcbf.envs.model import ArmParameters, build_model
+from mjcbf.errors import InvalidActionError, InvalidParameterError, UnknownNameError
+from mjcbf.safety import CBFFilter, HalfSpace, Sphere
+
+MODEL = build_model(ArmParameters(gravity=9.81))
+OBSTACLE = Sphere((0.0, -2.0), 0.2)
+angles = st.floats(-np.pi, np.pi, allow_nan=False)
+speeds = st.floats(-2.0, 2.0, allow_nan=False)
+torques = st.floats(-1.0, 1.0, allow_nan=False)
+
+
+def _at(model: mujoco.MjModel, q: np.ndarray, qd: np.ndarray) -> mujoco.MjData:
+    data = mujoco.MjData(model)
+    data.qpos[:], data.qvel[:] = q, qd
+    mujoco.mj_forward(model, data)
+    return data
+
+
+@settings(max_examples=200, deadline=None)
+@given(q1=angles, q2=angles, qd1=speeds, qd2=speeds, u1=torques, u2=torques)
+def test_filtered_action_satisfies_the_cbf_row(
+    q1: float, q2: float, qd1: float, qd2: float, u1: float, u2: float
+) -> None:
+    cbf = CBFFilter(MODEL, [OBSTACLE], ctrl_bounds=None)
+    data = _at(MODEL, np.array([q1, q2]), np.array([qd1, qd2]))
+    (row,) = cbf.rows(data)
+    if row.h < 0.0:  # the property is stated on the safe set h̃ ≥ 0
+        return
+    result = cbf.filter(data, np.array([u1, u2]))
+    assert np.all(np.isfinite(result.u))
+    if result.feasible:
+        assert row.L @ result.u + row.a + row.h >= -1e-9  # α(h̃) = 1·h̃
+    else:  # only where ‖L‖ ≈ 0 (erratum 5): then no ctrl can change dh̃/dt
+        assert float(row.L @ row.L) <= 1e-12
+
+
+def test_safe_nominal_is_returned_unchanged() -> None:
+    horizontal = build_model(ArmParameters(gravity=0.0))
+    cbf = CBFFilter(horizontal, [OBSTACLE])
+    data = _at(horizontal, np.array([0.5, 0.3]), np.zeros(2))  # far from the obstacle, at rest
+    u_hat = np.array([0.01, -0.02])
+    result = cbf.filter(data, u_hat)
+    np.testing.assert_array_equal(result.u, u_hat)
+    assert not result.active and result.status == "nominal" and result.correction == 0.0
+
+
+def test_several_obstacles_all_hold_within_bounds(rng: np.random.Generator) -> None:
+    obstacles = [Sphere((0.0, -2.0), 0.2), Sphere((1.2, -1.2), 0.2), HalfSpace((0.0, 1.0), -1.95)]
+    cbf = CBFFilter(MODEL, obstacles, ctrl_bounds=(np.full(2, -0.5), np.full(2, 0.5)))
+    checked = 0
+    for _ in range(200):
+        data = _at(MODEL, rng.uniform(-np.pi, np.pi, 2), rng.uniform(-1, 1, 2))
+        rows = cbf.rows(data)
+        if min(row.h for row in rows) < 0.0:
+            continue
+        result = cbf.filter(data, rng.uniform(-0.5, 0.5, 2) * 2)
+        assert np.all(np.abs(result.u) <= 0.5)
+        if result.feasible:
+            for row in rows:
+                assert row.L @ result.u + row.a + row.h >= -1e-6
+            checked += result.active
+    assert checked > 5  # the filter had to act on several of these states
+
+
+def test_infeasible_bounds_give_finite_u_and_feasible_false() -> None:
+    cbf = CBFFilter(MODEL, [OBSTACLE], ctrl_bounds=(np.full(2, -1e-4), np.full(2, 1e-4)))
+    # tip just outside the obstacle, falling into it fast: 0.1 mN m cannot stop it
+    data = _at(MODEL, np.array([-np.pi / 2 - 0.12, 0.0]), np.array([3.0, 0.0]))
+    result = cbf.filter(data, np.zeros(2))
+    assert np.all(np.isfinite(result.u)) and not result.feasible
+    assert result.status == "infeasible" and result.slack > 0.0
+
+
+def test_solver_can_be_chosen_by_name_and_agrees(rng: np.random.Generator) -> None:
+    obstacles = [Sphere((0.0, -2.0), 0.2), Sphere((1.2, -1.2), 0.2)]
+    by_osqp = CBFFilter(MODEL, obstacles, solver="osqp")
+    by_daqp = CBFFilter(MODEL, obstacles, solver="daqp")
+    for _ in range(50):
+        data = _at(MODEL, rng.uniform(-np.pi, np.pi, 2), rng.uniform(-1, 1, 2))
+        u_hat = rng.uniform(-1, 1, 2)
+        a, b = by_osqp.filter(data, u_hat), by_daqp.filter(data, u_hat)
+        if a.feasible and b.feasible:
+            np.testing.assert_allclose(a.u, b.u, atol=1e-6)
+
+
+def test_bad_arguments_are_refused_with_their_valid_range() -> None:
+    with pytest.raises(InvalidParameterError, match=r"time_headway must be a finite number > 0"):
+        CBFFilter(MODEL, [OBSTACLE], time_headway=0.0)
+    with pytest.raises(InvalidParameterError, match=r"alpha must be a gain > 0 \[1/s\]"):
+        CBFFilter(MODEL, [OBSTACLE], alpha=-1.0)
+    with pytest.raises(InvalidParameterError, match=r"at least one Sphere or HalfSpace"):
+        CBFFilter(MODEL, [])
+    with pytest.raises(InvalidParameterError, match=r"Sphere radius must be a finite number > 0"):
+        Sphere((0.0, 0.0), -1.0)
+    with pytest.raises(UnknownNameError, match=r"unknown or uninstalled QP solver 'cplex9'"):
+        CBFFilter(MODEL, [OBSTACLE], solver="cplex9")
+    with pytest.raises(InvalidParameterError, match=r"discretization must be one of"):
+        CBFFilter(MODEL, [OBSTACLE], discretization="euler")
+
+
+def test_bad_nominal_action_is_refused() -> None:
+    cbf = CBFFilter(MODEL, [OBSTACLE])
+    data = _at(MODEL, np.zeros(2), np.zeros(2))
+    with pytest.raises(InvalidActionError, match="u_nominal must be 2 finite numbers"):
+        cbf.filter(data, np.array([np.nan, 0.0]))
+
+
+def test_class_k_callable_alpha_is_used() -> None:
+    data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([1.0, 0.0]))
+    cubic = CBFFilter(MODEL, [OBSTACLE], alpha=lambda h: 5.0 * h**3, ctrl_bounds=None)
+    qp, rows = cubic.build_qp(data, np.zeros(2))
+    assert qp.b[0] == pytest.approx(-(rows[0].a + 5.0 * rows[0].h ** 3))
+
+
+def test_sampled_data_row_predicts_the_next_step(rng: np.random.Generator) -> None:
+    """h̃ after one RK4 step equals the sampled-data row's affine prediction.
+
+    The prediction is exact up to the curvature of the RK4 step in u: the error is second order
+    in the distance Δu from the linearization point. Measured over 200 random states (|q̇| ≤ 2
+    rad/s, |Δu| ≤ 0.3, i.e. 30 N m): at most 1.2e-4 m per ctrl² for h̃, 1.7e-8 m per ctrl² for V;
+    the tolerances are 3e-4 and 5e-8 per ctrl², plus round-off."""
+    cbf = CBFFilter(MODEL, [OBSTACLE, Sphere((1.0, 0.5), 0.3)], discretization="sampled")
+    pred = cbf._prediction
+    assert pred is not None
+    for _ in range(20):
+        data = _at(MODEL, rng.uniform(-np.pi, np.pi, 2), rng.uniform(-2, 2, 2))
+        u_ref = rng.uniform(-1, 1, 2)
+        prediction = pred.linearize(data, u_ref)
+        h0, G = prediction.h, prediction.dh_du
+        u = np.clip(u_ref + rng.uniform(-0.3, 0.3, 2), -1, 1)
+        nxt = mujoco.MjData(MODEL)
+        mujoco.mj_copyData(nxt, MODEL, data)
+        nxt.ctrl[:] = u
+        mujoco.mj_step(MODEL, nxt)
+        mujoco.mj_forward(MODEL, nxt)
+        actual = [row.h for row in cbf.rows(nxt)]
+        du2 = float(np.sum((u - u_ref) ** 2))
+        np.testing.assert_allclose(h0 + G @ (u - u_ref), actual, rtol=0, atol=3e-4 * du2 + 1e-10)
+        distances = [row.V for row in cbf.rows(nxt)]
+        V_pred = prediction.V + prediction.dV_du @ (u - u_ref)
+        np.testing.assert_allclose(V_pred, distances, rtol=0, atol=5e-8 * du2 + 1e-12)
