@@ -12,7 +12,7 @@ class InvalidParameterError(MjcbfError, ValueError):
 
 
 class UnknownNameError(MjcbfError, KeyError):
-    """A name (scenario, site, body, solver) is not one of the valid names (listed in the message)."""
+    """A name (scenario, site, body, solver) is not a valid one (the message lists them)."""
 
     def __str__(self) -> str:  # KeyError would quote the message; show it as written.
         return str(self.args[0]) if self.args else ""

@@ -78,13 +78,19 @@ def run_scenario(config: RunConfig, progress: bool = True) -> Run:
         render_mode="rgb_array",
     )
     obstacles = (Sphere(center=scenario.obstacle_center, radius=scenario.obstacle_radius),)
-    kwargs = {"time_headway": config.time_headway, "alpha": config.alpha}
     env: Any = (
-        SafeActionWrapper(base, obstacles, discretization=config.discretization, **kwargs)
+        SafeActionWrapper(
+            base,
+            obstacles,
+            time_headway=config.time_headway,
+            alpha=config.alpha,
+            discretization=config.discretization,
+        )
         if config.filtered
         else base
     )
-    meter = CBFFilter(base.model, obstacles, **kwargs)  # measures h̃ and V only
+    # measures h̃ and V only
+    meter = CBFFilter(base.model, obstacles, time_headway=config.time_headway, alpha=config.alpha)
     env.reset(seed=0, options={"scenario": scenario.name})
     model, data = base.model, base.data
     controller = PDController(model, scenario.reference, kp=scenario.kp, kd=scenario.kd)

@@ -11,7 +11,8 @@ from mjcbf.envs.model import ArmParameters, build_model
 from mjcbf.errors import UnknownNameError, UnsupportedModelError
 from mjcbf.safety import CBFFilter, HalfSpace, PointDynamics, Sphere
 
-H = 5e-6  # [s] step of the central difference: truncation O(H²) (measured 2e-7 here), round-off 1e-11
+# [s] step of the central difference: truncation O(H²) (measured 2e-7 here), round-off 1e-11
+H = 5e-6
 
 
 def _h_along(
@@ -134,8 +135,9 @@ def test_a_body_can_be_the_point(arm_model: mujoco.MjModel) -> None:
     [
         (
             '<general joint="j" dyntype="filter" dynprm="0.1"/>',
-            "actuator '#0' has activation dynamics (dyntype mjDYN_FILTER); the CBF needs force "
-            "affine in ctrl: use motor, position, velocity or general actuators with dyntype='none'",
+            "actuator '#0' has activation dynamics (dyntype mjDYN_FILTER); the CBF needs "
+            "force affine in ctrl: use motor, position, velocity or general actuators with "
+            "dyntype='none'",
         ),
         (
             '<motor joint="j" forcerange="-1 1"/>',

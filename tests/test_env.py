@@ -36,7 +36,7 @@ def _rollout(seed: int, steps: int = 200) -> list[np.ndarray]:
     out = [obs]
     for _ in range(steps):
         obs, reward, *_ = env.step(env.action_space.sample())
-        out.append(np.append(obs, reward))
+        out.append(np.append(obs, float(reward)))
     return out
 
 

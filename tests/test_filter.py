@@ -55,7 +55,11 @@ def test_safe_nominal_is_returned_unchanged() -> None:
 
 
 def test_several_obstacles_all_hold_within_bounds(rng: np.random.Generator) -> None:
-    obstacles = [Sphere((0.0, -2.0), 0.2), Sphere((1.2, -1.2), 0.2), HalfSpace((0.0, 1.0), -1.95)]
+    obstacles: list[Sphere | HalfSpace] = [
+        Sphere((0.0, -2.0), 0.2),
+        Sphere((1.2, -1.2), 0.2),
+        HalfSpace((0.0, 1.0), -1.95),
+    ]
     cbf = CBFFilter(MODEL, obstacles, ctrl_bounds=(np.full(2, -0.5), np.full(2, 0.5)))
     checked = 0
     for _ in range(200):
@@ -149,3 +153,44 @@ def test_sampled_data_row_predicts_the_next_step(rng: np.random.Generator) -> No
         distances = [row.V for row in cbf.rows(nxt)]
         V_pred = prediction.V + prediction.dV_du @ (u - u_ref)
         np.testing.assert_allclose(V_pred, distances, rtol=0, atol=5e-8 * du2 + 1e-12)
+
+
+def test_erratum3_alpha_acts_on_h_tilde_not_on_V() -> None:
+    cbf = CBFFilter(MODEL, [OBSTACLE], alpha=2.0, ctrl_bounds=None)
+    data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([0.8, 0.0]))  # V̇ ≠ 0
+    qp, (row,) = cbf.build_qp(data, np.zeros(2))
+    assert abs(row.h - row.V) > 0.1  # h̃ and V differ here
+    assert qp.b[0] == pytest.approx(-(row.a + 2.0 * row.h))
+    assert qp.b[0] != pytest.approx(-(row.a + 2.0 * row.V))
+
+
+def test_erratum4_the_row_constrains_dh_dt_and_so_depends_on_u() -> None:
+    # As printed, Eq. 15 constrains h̃ + α(h̃) ≥ 0, which no choice of τ can change. The
+    # filter's row is dh̃/dt + α(h̃) = L u + a + α(h̃) ≥ 0 (Definition 1), and L ≠ 0 here.
+    cbf = CBFFilter(MODEL, [OBSTACLE], ctrl_bounds=None)
+    data = _at(MODEL, np.array([-np.pi / 2 - 0.2, 0.0]), np.array([1.0, 0.0]))
+    (row,) = cbf.rows(data)
+    assert np.linalg.norm(row.L) > 0.1
+    result = cbf.filter(data, np.zeros(2))
+    assert result.active and row.L @ result.u + row.a + row.h == pytest.approx(0.0, abs=1e-9)
+
+
+def test_erratum5_singular_arm_with_L_zero_is_handled() -> None:
+    # Arm stretched straight down at the obstacle's centre: Jᵀn = 0, so L = 0 and no torque
+    # changes dh̃/dt. The filter must neither divide by ‖L‖ nor pretend to be feasible.
+    horizontal = build_model(ArmParameters(gravity=0.0))
+    cbf = CBFFilter(horizontal, [Sphere((0.0, -2.5), 0.2)], ctrl_bounds=None)
+    data = _at(horizontal, np.array([-np.pi / 2, 0.0]), np.array([0.0, 0.0]))
+    (row,) = cbf.rows(data)
+    assert float(row.L @ row.L) < 1e-20
+    with np.errstate(all="raise"):
+        result = cbf.filter(data, np.array([0.3, -0.1]))
+    assert np.all(np.isfinite(result.u))
+    # here a + α(h̃) = 0.3 > 0: û is safe and comes back
+    assert result.feasible and result.status == "nominal"
+    # the same singular pose with the tip 0.1 m inside an obstacle: h̃ < 0 and nothing can help
+    inside = CBFFilter(horizontal, [Sphere((0.0, -2.1), 0.2)], ctrl_bounds=None)
+    with np.errstate(all="raise"):
+        result = inside.filter(data, np.array([0.3, -0.1]))
+    assert np.all(np.isfinite(result.u)) and not result.feasible
+    assert result.status == "infeasible" and result.slack == pytest.approx(0.1)

@@ -43,15 +43,19 @@ class TwoLinkArmEnv(MujocoEnv):
     Observation (float64, shape (13,)): cos q, sin q, q̇ [rad/s], reference r [rad], end-effector
     position [m], obstacle centre y_o [m] and radius δ_o [m].
     Reward: -(‖wrap(q - r)‖² + c ‖ctrl‖²), the soft objective (4) with a control cost.
-    ``info``: ``reward_tracking``, ``reward_ctrl``, ``V`` (end effector to obstacle surface [m] after
-    the step) and ``cost`` (1.0 if V < 0 after any physics step of this env step, else 0.0).
+    ``info``: ``reward_tracking``, ``reward_ctrl``, ``V`` (end effector to obstacle surface [m]
+    after the step) and ``cost`` (1.0 if V < 0 after any physics step of this env step, else 0.0).
 
     ``reset(options={"scenario": "paper"})`` (or ``"paper-vertical"``) starts the exact set-up of
-    Sec. 5.1; a plain reset samples q and a small q̇ with h̃ ≥ 0.05 m for any τ_d ≤ 1.8 s, a random reference
-    and, with ``randomize_obstacle=True``, a random obstacle. All of it is deterministic given the seed.
+    Sec. 5.1; a plain reset samples q and a small q̇ with h̃ ≥ 0.05 m for any τ_d ≤ 1.8 s, a
+    random reference and, with ``randomize_obstacle=True``, a random obstacle. All of it is
+    deterministic given the seed.
     """
 
-    metadata = {"render_modes": ["human", "rgb_array", "depth_array"], "render_fps": 1000}
+    metadata: dict[str, Any] = {  # noqa: RUF012  (Gymnasium's convention)
+        "render_modes": ["human", "rgb_array", "depth_array"],
+        "render_fps": 1000,
+    }
 
     def __init__(
         self,
@@ -186,7 +190,7 @@ class TwoLinkArmEnv(MujocoEnv):
         )
 
     # --- Gymnasium API ----------------------------------------------------------------------
-    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:
+    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
         self._substep_cost = 0.0
         self.do_simulation(action, self.frame_skip)
         tracking = float(np.sum(wrap_angle(self.data.qpos - self.reference) ** 2))

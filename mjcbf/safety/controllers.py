@@ -32,7 +32,8 @@ class PDController:
     ) -> None:
         if model.nq != model.nv:
             raise InvalidParameterError(
-                f"PDController needs nq == nv (hinge/slide joints), got nq={model.nq}, nv={model.nv}"
+                "PDController needs nq == nv (hinge/slide joints), "
+                f"got nq={model.nq}, nv={model.nv}"
             )
         for name, gain in (("kp", kp), ("kd", kd)):
             if not np.isfinite(gain) or gain <= 0:

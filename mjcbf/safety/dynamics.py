@@ -42,7 +42,7 @@ class PointState(NamedTuple):
 
 
 def resolve_point(model: mujoco.MjModel, point: str) -> tuple[str, int]:
-    """``("site", id)`` or ``("body", id)`` for a site or body name; else list the names there are."""
+    """``("site", id)`` or ``("body", id)`` for a site or body name; else list the names."""
     site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, point)
     if site >= 0:
         return "site", int(site)
@@ -58,23 +58,26 @@ def resolve_point(model: mujoco.MjModel, point: str) -> tuple[str, int]:
 
 
 def check_affine_actuators(model: mujoco.MjModel) -> None:
-    """Refuse actuators whose force is not affine in ctrl (activation dynamics, gain or force limits)."""
+    """Refuse actuators whose force is not affine in ctrl (activation, gain or force limits)."""
     for i in range(model.nu):
         name = model.actuator(i).name or f"#{i}"
+        dyn = mujoco.mjtDyn(model.actuator_dyntype[i]).name
+        gain = mujoco.mjtGain(model.actuator_gaintype[i]).name
+        bias = mujoco.mjtBias(model.actuator_biastype[i]).name
         if model.actuator_dyntype[i] != mujoco.mjtDyn.mjDYN_NONE:
             raise UnsupportedModelError(
-                f"actuator {name!r} has activation dynamics (dyntype "
-                f"{mujoco.mjtDyn(model.actuator_dyntype[i]).name}); the CBF needs force affine in ctrl: "
-                "use motor, position, velocity or general actuators with dyntype='none'"
+                f"actuator {name!r} has activation dynamics (dyntype {dyn}); the CBF needs "
+                "force affine in ctrl: use motor, position, velocity or general actuators "
+                "with dyntype='none'"
             )
         if model.actuator_gaintype[i] != mujoco.mjtGain.mjGAIN_FIXED:
             raise UnsupportedModelError(
-                f"actuator {name!r} has gaintype {mujoco.mjtGain(model.actuator_gaintype[i]).name}; "
+                f"actuator {name!r} has gaintype {gain}; "
                 "only fixed gains (gaintype='fixed') keep the force affine in ctrl"
             )
         if model.actuator_biastype[i] not in _AFFINE_BIAS:
             raise UnsupportedModelError(
-                f"actuator {name!r} has biastype {mujoco.mjtBias(model.actuator_biastype[i]).name}; "
+                f"actuator {name!r} has biastype {bias}; "
                 "only biastype 'none' or 'affine' keep the force affine in ctrl"
             )
         if model.actuator_forcelimited[i]:

@@ -13,9 +13,7 @@ from numpy.typing import NDArray
 from mjcbf.errors import InvalidActionError, InvalidParameterError
 from mjcbf.safety.barriers import BarrierRow, Obstacle, check_obstacles
 from mjcbf.safety.dynamics import PointDynamics
-from mjcbf.safety.sampled import LINEARIZATION_MARGIN, OnePeriodPrediction
 from mjcbf.safety.qp import (
-    FEASIBILITY_TOL,
     QP,
     OsqpQP,
     QpsolversQP,
@@ -25,10 +23,13 @@ from mjcbf.safety.qp import (
     project_halfspace_box,
     row_slack,
 )
+from mjcbf.safety.sampled import LINEARIZATION_MARGIN, OnePeriodPrediction
 
 Array = NDArray[np.float64]
 Alpha = float | Callable[[float], float]
-Bounds = str | tuple[Sequence[float], Sequence[float]] | None
+Bounds = (
+    str | tuple[Sequence[float] | NDArray[np.float64], Sequence[float] | NDArray[np.float64]] | None
+)
 DISCRETIZATIONS = ("continuous", "sampled")
 _RELINEARIZE = 1e-4  # [ctrl units] re-linearize the sampled-data row when u moved further
 
@@ -145,7 +146,8 @@ class CBFFilter:
         self.nu = model.nu
         if discretization not in DISCRETIZATIONS:
             raise InvalidParameterError(
-                f"discretization must be one of {', '.join(DISCRETIZATIONS)}, got {discretization!r}"
+                f"discretization must be one of {', '.join(DISCRETIZATIONS)}, "
+                f"got {discretization!r}"
             )
         if int(period_steps) != period_steps or period_steps < 1:
             raise InvalidParameterError(

@@ -87,7 +87,7 @@ class OnePeriodPrediction:
         m, s = self.model, self._scratch
         mujoco.mj_setState(m, s, self._state, self._spec)
         s.ctrl[:] = u
-        distances = []
+        distances: list[float] = []
         for _ in range(self.n_steps):
             mujoco.mj_step(m, s)
             mujoco.mj_kinematics(m, s)

@@ -19,7 +19,7 @@ from mjcbf.safety.monitor import SafetyMonitor
 Array = NDArray[np.float64]
 
 
-class SafeActionWrapper(gym.ActionWrapper):  # type: ignore[type-arg]
+class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
     """Filter every action through :class:`CBFFilter` before the wrapped MuJoCo env applies it.
 
     The env's action must be its ``data.ctrl`` (as in Gymnasium's MuJoCo envs and ours). Each
@@ -40,7 +40,7 @@ class SafeActionWrapper(gym.ActionWrapper):  # type: ignore[type-arg]
 
     def __init__(
         self,
-        env: gym.Env,  # type: ignore[type-arg]
+        env: gym.Env[Any, Any],
         obstacles: Sequence[Obstacle] | Obstacle,
         point: str = "end_effector",
         time_headway: float = 1.8,

@@ -1,0 +1,53 @@
+"""``mjcbf simulate``: the files and keys that design.md promises."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mjcbf.cli import main
+from mjcbf.simulate import TRAJECTORY_KEYS
+
+SUMMARY_KEYS = {
+    "scenario",
+    "filter",
+    "steps",
+    "duration_s",
+    "min_V",
+    "min_h",
+    "violation_steps",
+    "filter_active_steps",
+    "max_correction",
+    "final_q",
+    "final_V",
+}
+
+
+@pytest.mark.parametrize("filtered", [False, True])
+def test_simulate_writes_summary_and_trajectory(tmp_path: Path, filtered: bool) -> None:
+    out = tmp_path / "run"
+    argv = ["simulate", "--scenario", "paper", "--duration", "0.5", "--out", str(out)]
+    argv += ["--no-video", "--no-plots", "--quiet"] + ([] if filtered else ["--no-filter"])
+    assert main(argv) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["filter"] is filtered and summary["scenario"] == "paper"
+    assert summary["steps"] == 500 and summary["duration_s"] == pytest.approx(0.5)
+    traj = np.load(out / "trajectory.npz")
+    assert set(traj.files) == set(TRAJECTORY_KEYS)
+    assert all(traj[k].shape[0] == 500 for k in TRAJECTORY_KEYS)
+    assert traj["q"].dtype == np.float64 and traj["active"].dtype == bool
+    np.testing.assert_allclose(traj["t"][[0, -1]], [0.001, 0.5])
+    assert summary["min_V"] == pytest.approx(float(traj["V"].min()))
+
+
+def test_bad_scenario_is_refused_with_the_choices(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as err:
+        main(["simulate", "--scenario", "moon"])
+    assert err.value.code == 2
+    assert (
+        "invalid choice: 'moon' (choose from 'paper', 'paper-vertical')" in capsys.readouterr().err
+    )

@@ -1,0 +1,168 @@
+"""SafeActionWrapper: stub env, bad actions, names, make_vec, Gymnasium's Reacher-v5."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+import mjcbf
+from mjcbf import HalfSpace, SafeActionWrapper, Sphere
+from mjcbf.envs import TwoLinkArmEnv
+from mjcbf.envs.model import ArmParameters, build_model
+from mjcbf.errors import InvalidActionError, UnknownNameError
+
+OBSTACLE = Sphere((0.0, -2.0), 0.2)
+
+
+class RecordingArmEnv(gym.Env[np.ndarray, np.ndarray]):
+    """A stub MuJoCo env: it records every action it receives and steps the arm once."""
+
+    def __init__(self) -> None:
+        self.model = build_model(ArmParameters())
+        self.data = mujoco.MjData(self.model)
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float64)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (4,), dtype=np.float64)
+        self.received: list[np.ndarray] = []
+
+    def _obs(self) -> np.ndarray:
+        return np.concatenate([self.data.qpos, self.data.qvel])
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        super().reset(seed=seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = [-np.pi / 2 + 0.25, 0.0]  # tip 0.05 m from the obstacle
+        self.data.qvel[:] = [-0.6, 0.0]  # swinging into it
+        mujoco.mj_forward(self.model, self.data)
+        return self._obs(), {}
+
+    def step(self, action: np.ndarray) -> Any:
+        self.received.append(np.array(action))
+        self.data.ctrl[:] = action
+        mujoco.mj_step(self.model, self.data)
+        return self._obs(), 0.0, False, False, {}
+
+
+def test_stub_env_receives_the_filtered_action() -> None:
+    env = RecordingArmEnv()
+    wrapped = SafeActionWrapper(env, [OBSTACLE])
+    wrapped.reset(seed=0)
+    nominal = np.array([-1.0, 0.0])  # full torque into the obstacle
+    _, _, _, _, info = wrapped.step(nominal)
+    assert len(env.received) == 1
+    np.testing.assert_array_equal(env.received[0], wrapped.last_result.u)  # type: ignore[union-attr]
+    assert info["cbf"]["active"] and info["cbf"]["correction"] > 0.01
+    np.testing.assert_array_equal(info["cbf"]["nominal_action"], nominal)
+    assert set(info["cbf"]) >= {
+        "h",
+        "V",
+        "active",
+        "correction",
+        "feasible",
+        "status",
+        "nominal_action",
+    }
+    assert info["cost"] == 0.0
+
+
+def test_stub_env_never_enters_under_full_torque_into_the_obstacle() -> None:
+    env = RecordingArmEnv()
+    wrapped = SafeActionWrapper(env, [OBSTACLE])
+    wrapped.reset(seed=0)
+    monitor = mjcbf.safety.SafetyMonitor(env.model, [OBSTACLE], "end_effector")
+    for _ in range(3000):
+        wrapped.step(np.array([-1.0, 0.0]))
+        assert monitor.distance(env.data) >= 0.0
+
+
+@pytest.mark.parametrize(
+    ("action", "message"),
+    [
+        (np.array([np.nan, 0.0]), "action must be finite (no NaN or inf), got [nan, 0.0]"),
+        (np.array([np.inf, 0.0]), "action must be finite (no NaN or inf), got [inf, 0.0]"),
+        (np.zeros(3), "action must have shape (2,), got shape (3,)"),
+        ("left", "action must be numeric, got 'left'"),
+    ],
+)
+def test_bad_actions_are_rejected_before_touching_the_simulation(action: Any, message: str) -> None:
+    env = RecordingArmEnv()
+    wrapped = SafeActionWrapper(env, [OBSTACLE])
+    wrapped.reset(seed=0)
+    before = (env.data.qpos.copy(), env.data.qvel.copy(), env.data.ctrl.copy(), env.data.time)
+    with pytest.raises(InvalidActionError) as err:
+        wrapped.step(action)
+    assert str(err.value) == message
+    assert env.received == []
+    np.testing.assert_array_equal(env.data.qpos, before[0])
+    np.testing.assert_array_equal(env.data.qvel, before[1])
+    np.testing.assert_array_equal(env.data.ctrl, before[2])
+    assert env.data.time == before[3]
+
+
+def test_actions_are_clipped_to_the_action_space_like_gymnasium() -> None:
+    env = RecordingArmEnv()
+    wrapped = SafeActionWrapper(env, [Sphere((5.0, 5.0), 0.1)])  # far away: filter inactive
+    wrapped.reset(seed=0)
+    wrapped.step(np.array([3.0, -7.0]))
+    np.testing.assert_array_equal(env.received[0], [1.0, -1.0])
+
+
+def test_unknown_point_lists_the_available_names() -> None:
+    with pytest.raises(
+        UnknownNameError, match=r"unknown point 'hand'.*sites: end_effector; bodies: link1"
+    ):
+        SafeActionWrapper(RecordingArmEnv(), [OBSTACLE], point="hand")
+
+
+def test_non_box_and_non_mujoco_envs_are_refused() -> None:
+    with pytest.raises(TypeError) as err:
+        SafeActionWrapper(gym.make("CartPole-v1"), [OBSTACLE])
+    assert str(err.value) == (
+        "SafeActionWrapper needs a Box action space (continuous ctrl), got Discrete: Discrete(2)"
+    )
+    with pytest.raises(TypeError) as err:
+        SafeActionWrapper(gym.make("Pendulum-v1"), [OBSTACLE])
+    assert str(err.value).startswith(
+        "SafeActionWrapper needs a MuJoCo env (env.unwrapped.model: mujoco.MjModel, "
+        "env.unwrapped.data: mujoco.MjData), got PendulumEnv"
+    )
+
+
+def test_cost_flags_any_physics_step_inside_the_obstacle() -> None:
+    # frame_skip 20: the tip dives in and may leave again within one env step
+    base = TwoLinkArmEnv(frame_skip=20)
+    wrapped = SafeActionWrapper(base, [OBSTACLE], discretization="continuous", ctrl_bounds=None)
+    wrapped.reset(seed=0, options={"scenario": "paper"})
+    base.set_state(np.array([-np.pi / 2 + 0.1, 0.0]), np.array([-3.0, 0.0]))
+    _, _, _, _, info = wrapped.step(np.zeros(2))
+    assert info["cost"] == 1.0
+
+
+def test_runs_inside_make_vec() -> None:
+    envs = gym.make_vec(
+        mjcbf.ENV_ID,
+        num_envs=2,
+        vectorization_mode="sync",
+        wrappers=[lambda env: SafeActionWrapper(env, [OBSTACLE])],
+    )
+    envs.reset(seed=0)
+    for _ in range(5):
+        _, _, _, _, infos = envs.step(np.tile([0.0, -1.0], (2, 1)))
+    assert "cbf" in infos and infos["cost"].shape == (2,)
+    envs.close()
+
+
+def test_reacher_v5_fingertip_stays_out_of_a_sphere() -> None:
+    env = gym.make("Reacher-v5")
+    # The fingertip starts 0.21 m from the base; keep it out of a 4 cm ball in its reach.
+    wrapped = SafeActionWrapper(
+        env, [Sphere((0.0, 0.15), 0.04), HalfSpace((0.0, 0.0, 1.0), -1.0)], point="fingertip"
+    )
+    wrapped.reset(seed=0)
+    assert wrapped.cbf.period == pytest.approx(0.02)  # RK4 10 ms, frame_skip 2
+    _, _, _, _, info = wrapped.step(np.zeros(2))
+    assert info["cbf"]["feasible"] and np.isfinite(info["cbf"]["h"])
