@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from mjcbf.bench import BENCHMARKS
 from mjcbf.envs.scenarios import SCENARIOS
 from mjcbf.errors import MjcbfError
 
@@ -53,6 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-filter", action="store_true", help="nominal PD control only")
     cmp_ = sub.add_parser("compare", help="run a scenario without and with the CBF, side by side")
     _add_run_options(cmp_)
+    bench = sub.add_parser("bench", help="the violation and speed benchmarks")
+    bench_sub = bench.add_subparsers(dest="benchmark", required=True)
+    for name in BENCHMARKS:
+        module = importlib.import_module(f"mjcbf.bench.{name}")
+        module.add_arguments(bench_sub.add_parser(name, help=module.__doc__.splitlines()[0]))
     demo = sub.add_parser("demo", help="compare both paper scenarios into --out (make demo)")
     demo.add_argument("--out", type=Path, default=Path("out"))
     demo.add_argument("--quiet", action="store_true")
@@ -147,6 +154,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
+        if args.command == "bench":
+            return int(importlib.import_module(f"mjcbf.bench.{args.benchmark}").run(args))
         return {"simulate": simulate, "compare": compare, "demo": demo}[args.command](args)
     except MjcbfError as err:
         print(f"mjcbf: error: {err}", file=sys.stderr)

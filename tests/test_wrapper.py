@@ -22,10 +22,13 @@ OBSTACLE = Sphere((0.0, -2.0), 0.2)
 class RecordingArmEnv(gym.Env[np.ndarray, np.ndarray]):
     """A stub MuJoCo env: it records every action it receives and steps the arm once."""
 
-    def __init__(self) -> None:
+    def __init__(self, limited: bool = True) -> None:
         self.model = build_model(ArmParameters())
+        if not limited:  # the paper's setting: no torque limit
+            self.model.actuator_ctrllimited[:] = 0
         self.data = mujoco.MjData(self.model)
-        self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float64)
+        bound = 1.0 if limited else 1e3
+        self.action_space = spaces.Box(-bound, bound, (2,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, (4,), dtype=np.float64)
         self.received: list[np.ndarray] = []
 
@@ -35,8 +38,8 @@ class RecordingArmEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[:] = [-np.pi / 2 + 0.25, 0.0]  # tip 0.05 m from the obstacle
-        self.data.qvel[:] = [-0.6, 0.0]  # swinging into it
+        self.data.qpos[:] = [-np.pi / 2 + 0.25, 0.0]  # tip 0.3 m from the obstacle surface
+        self.data.qvel[:] = [-0.05, 0.0]  # swinging into it, h̃ = +0.12 m: inside the safe set
         mujoco.mj_forward(self.model, self.data)
         return self._obs(), {}
 
@@ -51,7 +54,7 @@ def test_stub_env_receives_the_filtered_action() -> None:
     env = RecordingArmEnv()
     wrapped = SafeActionWrapper(env, [OBSTACLE])
     wrapped.reset(seed=0)
-    nominal = np.array([-1.0, 0.0])  # full torque into the obstacle
+    nominal = np.array([-1.0, -1.0])  # full torque, the elbow bending the tip into the obstacle
     _, _, _, _, info = wrapped.step(nominal)
     assert len(env.received) == 1
     np.testing.assert_array_equal(env.received[0], wrapped.last_result.u)  # type: ignore[union-attr]
@@ -69,14 +72,26 @@ def test_stub_env_receives_the_filtered_action() -> None:
     assert info["cost"] == 0.0
 
 
-def test_stub_env_never_enters_under_full_torque_into_the_obstacle() -> None:
-    env = RecordingArmEnv()
-    wrapped = SafeActionWrapper(env, [OBSTACLE])
+@pytest.mark.parametrize("discretization", ["sampled", "continuous"])
+def test_without_torque_limits_a_nominal_pushing_in_never_gets_in(discretization: str) -> None:
+    # The paper's setting (unbounded torque): a stiff, damped task-space PD that drives the tip
+    # to the obstacle's centre (50 N/m, 20 N s/m), for 2 s.
+    env = RecordingArmEnv(limited=False)
+    wrapped = SafeActionWrapper(env, [OBSTACLE], discretization=discretization)
+    assert wrapped.cbf.bounds is None
     wrapped.reset(seed=0)
     monitor = mjcbf.safety.SafetyMonitor(env.model, [OBSTACLE], "end_effector")
-    for _ in range(3000):
-        wrapped.step(np.array([-1.0, 0.0]))
+    jac = np.zeros((3, 2))
+    for _ in range(2000):
+        mujoco.mj_jacSite(env.model, env.data, jac, None, 0)
+        towards = np.array([0.0, -2.0, 0.0]) - env.data.site_xpos[0]
+        force = 50.0 * towards - 20.0 * jac @ env.data.qvel
+        push = jac.T @ force / 100.0  # ctrl = τ / gear
+        _, _, _, _, info = wrapped.step(push)
+        assert info["cbf"]["feasible"] and info["cost"] == 0.0
         assert monitor.distance(env.data) >= 0.0
+    # approaching as h̃ = 0 allows (V ∝ exp(−t/τ_d)), not kept far away: 0.30 m → < 0.15 m
+    assert info["cbf"]["V"] < 0.15
 
 
 @pytest.mark.parametrize(

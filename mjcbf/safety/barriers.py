@@ -77,35 +77,26 @@ class Sphere:
         object.__setattr__(self, "center", tuple(center.tolist()))
         object.__setattr__(self, "radius", radius)
 
+    def surface(self, p: Sequence[float]) -> tuple[float, list[float], float]:
+        """(V, n, 1/d): distance V = d − δ_o [m], outward unit normal n = (p − y_o)/d, and the
+        curvature 1/d [1/m] of the level set through p (n is arbitrary at the centre)."""
+        e = [pi - ci for pi, ci in zip(p, self.center, strict=False)]
+        d = math.sqrt(sum(ei * ei for ei in e))
+        if d < _MIN_DISTANCE:
+            return -self.radius, [1.0] + [0.0] * (len(e) - 1), 1.0 / _MIN_DISTANCE
+        return d - self.radius, [ei / d for ei in e], 1.0 / d
+
     def distance(self, p: Array) -> float:
         """V(p) = ‖p − y_o‖ − δ_o [m] (Sec. 3.1)."""
-        k = len(self.center)
-        return float(np.linalg.norm(p[:k] - np.asarray(self.center)) - self.radius)
-
-    def _normal(self, p: Array) -> tuple[Array, float]:
-        """Outward unit normal n = (p − y_o)/d and d = ‖p − y_o‖ (n arbitrary at the centre)."""
-        e = p[: len(self.center)] - np.asarray(self.center)
-        d = float(np.linalg.norm(e))
-        if d < _MIN_DISTANCE:
-            return np.eye(len(self.center))[0], _MIN_DISTANCE
-        return e / d, d
+        return math.dist(p.tolist()[: len(self.center)], self.center) - self.radius
 
     def headway(self, p: Array, v: Array, tau_d: float) -> float:
         """h̃ = V + τ_d V̇ (Eq. 8) at position p [m] and velocity v [m/s], V̇ = nᵀv (Eq. 9)."""
-        n, d = self._normal(p)
-        return d - self.radius + tau_d * float(n @ v[: len(self.center)])
+        return _headway(self, p, v, tau_d)
 
     def row(self, s: PointState, tau_d: float) -> BarrierRow:
         """The row (L, a, h̃, V) at the state ``s`` with time headway ``tau_d`` [s]."""
-        k = len(self.center)
-        n, d = self._normal(s.p)
-        v = s.v[:k]
-        V = d - self.radius
-        Vdot = float(n @ v)  # Eq. 9
-        curvature = (float(v @ v) - Vdot * Vdot) / d  # first two terms of Eq. 11
-        L = tau_d * (n @ s.JMinvB[:k])
-        a = Vdot + tau_d * (curvature + float(n @ s.jdot_qdot[:k]) + float(n @ s.JMinvc[:k]))
-        return BarrierRow(L=L, a=a, h=V + tau_d * Vdot, V=V)
+        return _row(self, s, tau_d)
 
 
 @dataclass(frozen=True)
@@ -132,26 +123,47 @@ class HalfSpace:
         object.__setattr__(self, "normal", tuple((normal / norm).tolist()))
         object.__setattr__(self, "offset", float(self.offset))
 
+    def surface(self, p: Sequence[float]) -> tuple[float, list[float], float]:
+        """(V, n, 0): V = nᵀp − o [m], the unit normal n, and zero curvature."""
+        V = sum(ni * pi for ni, pi in zip(self.normal, p, strict=False)) - self.offset
+        return V, list(self.normal), 0.0
+
     def distance(self, p: Array) -> float:
         """V(p) = nᵀp − o [m]."""
-        k = len(self.normal)
-        return float(np.asarray(self.normal) @ p[:k] - self.offset)
+        return self.surface(p.tolist())[0]
 
     def headway(self, p: Array, v: Array, tau_d: float) -> float:
         """h̃ = V + τ_d nᵀv (Eq. 8) at position p [m] and velocity v [m/s]."""
-        n = np.asarray(self.normal)
-        k = len(self.normal)
-        return float(n @ p[:k]) - self.offset + tau_d * float(n @ v[:k])
+        return _headway(self, p, v, tau_d)
 
     def row(self, s: PointState, tau_d: float) -> BarrierRow:
         """The row (L, a, h̃, V); no curvature term for a plane."""
-        k = len(self.normal)
-        n = np.asarray(self.normal)
-        V = float(n @ s.p[:k]) - self.offset
-        Vdot = float(n @ s.v[:k])
-        L = tau_d * (n @ s.JMinvB[:k])
-        a = Vdot + tau_d * (float(n @ s.jdot_qdot[:k]) + float(n @ s.JMinvc[:k]))
-        return BarrierRow(L=L, a=a, h=V + tau_d * Vdot, V=V)
+        return _row(self, s, tau_d)
+
+
+def _dot(x: Sequence[float], y: Sequence[float]) -> float:
+    return sum(xi * yi for xi, yi in zip(x, y, strict=False))
+
+
+def _headway(obstacle: Sphere | HalfSpace, p: Array, v: Array, tau_d: float) -> float:
+    """h̃ = V + τ_d nᵀv (Eqs. 8-9)."""
+    V, n, _ = obstacle.surface(p.tolist())
+    return V + tau_d * _dot(n, v.tolist())
+
+
+def _row(obstacle: Sphere | HalfSpace, s: PointState, tau_d: float) -> BarrierRow:
+    """L = τ_d nᵀJM⁻¹B, a = V̇ + τ_d [κ + nᵀJ̇q̇ + nᵀJM⁻¹c], κ = (‖ṗ‖² − V̇²)/d (Eqs. 9-13).
+
+    Plain floats: for the 2-3 numbers involved this is several times faster than numpy."""
+    V, n, inv_d = obstacle.surface(s.p.tolist())
+    k = len(n)
+    v = s.v.tolist()[:k]
+    Vdot = _dot(n, v)  # Eq. 9
+    curvature = (_dot(v, v) - Vdot * Vdot) * inv_d  # first two terms of Eq. 11
+    drift = curvature + _dot(n, s.jdot_qdot.tolist()) + _dot(n, s.JMinvc.tolist())
+    columns = s.JMinvB.tolist()[:k]
+    L = [tau_d * sum(n[j] * columns[j][i] for j in range(k)) for i in range(len(columns[0]))]
+    return BarrierRow(L=np.array(L), a=Vdot + tau_d * drift, h=V + tau_d * Vdot, V=V)
 
 
 Obstacle = Sphere | HalfSpace

@@ -159,9 +159,12 @@ class PointDynamics:
         self.body = int(model.site_bodyid[self.id]) if self.kind == "site" else self.id
         self.actuators = ActuatorMap(model)
         nv, nu = model.nv, model.nu
-        self._jacp = np.zeros((3, nv))
-        self._jacdot = np.zeros((3, nv))
-        self._rhs = np.zeros((nu + 1, nv))
+        self._jacs = np.zeros((6, nv))  # rows: J, then J̇ (mj_jacDot)
+        self._jacp, self._jacdot = self._jacs[:3], self._jacs[3:]
+        self._rhs = np.zeros((nu + 1, nv))  # rows: Bᵀ (set once when B is constant), then c
+        self._rhs[:nu] = (
+            self.actuators.B(mujoco.MjData(model)).T if self.actuators.constant else 0.0
+        )
         self._sol = np.zeros((nu + 1, nv))
         self._nu = nu
 
@@ -179,23 +182,19 @@ class PointDynamics:
 
     def evaluate(self, data: mujoco.MjData) -> PointState:
         """Everything the barriers need at the current state (valid after ``mj_forward``)."""
-        m, nu = self.model, self._nu
+        m, nu, rhs, jacs = self.model, self._nu, self._rhs, self._jacs
         p = self.position(data).copy()
-        J = self.jacobian(data)
-        mujoco.mj_jacDot(m, data, self._jacdot, None, p, self.body)
-        qvel = data.qvel
-        rhs = self._rhs
-        rhs[:nu] = self.actuators.B(data).T
+        self.jacobian(data)  # into jacs[:3]
+        mujoco.mj_jacDot(m, data, self._jacdot, None, p, self.body)  # into jacs[3:]
+        if not self.actuators.constant:
+            rhs[:nu] = self.actuators.B(data).T
         c = rhs[nu]
         np.subtract(data.qfrc_smooth, data.qfrc_actuator, out=c)
         if self.actuators.has_bias:
             c += self.actuators.c_act(data)
         mujoco.mj_solveM(m, data, self._sol, rhs)
-        JMinv = self._sol @ J.T  # (nu + 1, 3): rows (M⁻¹B)ᵀJᵀ and (M⁻¹c)ᵀJᵀ
+        JMinv = self._jacp @ self._sol.T  # (3, nu + 1): columns J M⁻¹ B and J M⁻¹ c
+        rates = jacs @ data.qvel  # J q̇ and J̇ q̇ in one product
         return PointState(
-            p=p,
-            v=J @ qvel,
-            jdot_qdot=self._jacdot @ qvel,
-            JMinvB=JMinv[:nu].T.copy(),
-            JMinvc=JMinv[nu].copy(),
+            p=p, v=rates[:3], jdot_qdot=rates[3:], JMinvB=JMinv[:, :nu], JMinvc=JMinv[:, nu]
         )

@@ -219,7 +219,7 @@ class CBFFilter:
             solution = self._solve(qp)
         u = solution.u
         self._last_u = u if self._prediction is not None else None
-        correction = float(np.linalg.norm(u - u_hat))
+        correction = math.dist(u.tolist(), u_hat.tolist())
         active = correction > 0.0
         if not solution.feasible:
             status = "infeasible"
@@ -256,12 +256,12 @@ class CBFFilter:
         return self._solve_rows(qp, self._full_solver)
 
     def _solve_rows(self, qp: QP, solver: OsqpQP | QpsolversQP) -> Solution:
-        if _nominal_is_safe(qp):
-            return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
-        if self._closed_form and qp.b.size == 1:
+        if self._closed_form and qp.b.size == 1:  # exact; returns û itself when it is safe
             if qp.lo is None or qp.hi is None:
                 return project_halfspace(qp.u_nominal, qp.L[0], float(qp.b[0]))
             return project_halfspace_box(qp.u_nominal, qp.L[0], float(qp.b[0]), qp.lo, qp.hi)
+        if _nominal_is_safe(qp):
+            return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
         return solver.solve(qp)
 
 

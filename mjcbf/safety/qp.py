@@ -24,6 +24,7 @@ from mjcbf.errors import UnknownNameError
 Array = NDArray[np.float64]
 
 NORM_EPS = 1e-12  # ‖L‖² below this counts as L = 0 (erratum 5): the row cannot be steered
+_STEER_EPS = 1e-6  # |L_i| below this: coordinate i does not steer the row (√NORM_EPS)
 FEASIBILITY_TOL = 1e-7  # [m/s] a row holds when L u − b ≥ −FEASIBILITY_TOL
 SLACK_WEIGHT = 1e6  # weight ρ of the squared slack that relaxes infeasible rows
 
@@ -87,32 +88,50 @@ def project_halfspace_box(u_nominal: Array, L: Array, b: float, lo: Array, hi: A
     """Exact solution of one row with box bounds.
 
     By the KKT conditions the minimizer is ``u(λ) = clip(û + λ L, lo, hi)`` for the least λ ≥ 0
-    with ``L u(λ) ≥ b``; ``L u(λ)`` is piecewise linear and non-decreasing in λ, so λ is found
-    exactly between consecutive breakpoints. When even the box corner that maximizes L u misses b,
-    that corner is returned (the least violation) with ``feasible=False``.
+    with ``L u(λ) ≥ b``. ``g(λ) = L u(λ)`` is piecewise linear and non-decreasing; its slope is
+    Σ L_i² over the coordinates inside the box, and changes where a coordinate enters or leaves
+    it. Sweeping those events in order finds λ exactly. When even the box corner that maximizes
+    L u misses b, that corner is returned (the least violation) with ``feasible=False``.
+    Plain floats: nu is small, and this is the filter's hot path.
     """
-    u0 = np.clip(u_nominal, lo, hi)
-    if float(L @ u0) >= b:
-        return Solution(u=u0, feasible=True, slack=0.0, solver="closed_form_box")
-    steer = np.abs(L) > np.sqrt(NORM_EPS)
-    best = u0.copy()
-    best[steer] = np.where(L[steer] > 0.0, hi[steer], lo[steer])
-    best_value = float(L @ best)
-    if best_value < b:
-        return Solution(u=best, feasible=False, slack=b - best_value, solver="closed_form_box")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        crossings = np.concatenate(
-            [(hi - u_nominal)[steer] / L[steer], (lo - u_nominal)[steer] / L[steer]]
+    uh, Ll, lo_l, hi_l = u_nominal.tolist(), L.tolist(), lo.tolist(), hi.tolist()
+    u0 = [min(max(x, a), c) for x, a, c in zip(uh, lo_l, hi_l, strict=True)]
+    value = sum(li * ui for li, ui in zip(Ll, u0, strict=True))
+    if value >= b:
+        return Solution(u=np.array(u0), feasible=True, slack=0.0, solver="closed_form_box")
+    steer = [abs(li) > _STEER_EPS for li in Ll]
+    corner = [
+        (c if li > 0.0 else a) if st else x
+        for li, st, x, a, c in zip(Ll, steer, u0, lo_l, hi_l, strict=True)
+    ]
+    best = sum(li * ui for li, ui in zip(Ll, corner, strict=True))
+    if best < b:
+        return Solution(
+            u=np.array(corner), feasible=False, slack=b - best, solver="closed_form_box"
         )
-    breaks = np.unique(crossings[crossings > 0.0])
-    lam_prev, value_prev, lam_star = 0.0, float(L @ u0), float(breaks[-1])
-    for lam in breaks:
-        value = float(L @ np.clip(u_nominal + lam * L, lo, hi))
-        if value >= b:  # L u(λ) is linear on [lam_prev, lam]: interpolate exactly
-            lam_star = lam_prev + (b - value_prev) * (lam - lam_prev) / (value - value_prev)
+    # Events (λ, change of slope): coordinate i moves as û_i + λ L_i, free while inside the box.
+    events: list[tuple[float, float]] = []
+    slope = 0.0
+    for li, st, x, a, c in zip(Ll, steer, uh, lo_l, hi_l, strict=True):
+        if not st:
+            continue
+        enter, leave = ((a - x) / li, (c - x) / li) if li > 0.0 else ((c - x) / li, (a - x) / li)
+        w = li * li
+        if enter > 0.0:
+            events.append((enter, w))
+        elif leave > 0.0:
+            slope += w  # free from λ = 0
+        if leave > 0.0:
+            events.append((leave, -w))
+    events.sort()
+    lam = 0.0
+    for at, change in events:
+        reach = value + slope * (at - lam)
+        if reach >= b:
             break
-        lam_prev, value_prev = float(lam), value
-    u = np.clip(u_nominal + lam_star * L, lo, hi)
+        value, lam, slope = reach, at, slope + change
+    lam += (b - value) / slope if slope > 0.0 else 0.0  # slope 0 only through round-off
+    u = np.clip(u_nominal + lam * L, lo, hi)
     return Solution(u=u, feasible=True, slack=max(0.0, b - float(L @ u)), solver="closed_form_box")
 
 
