@@ -108,15 +108,20 @@ def simulate(args: argparse.Namespace) -> int:
     run = run_scenario(_config(args, not args.no_filter), progress=not args.quiet)
     save_run(run, out)
     files = _media(args, [run], out)
-    s = run.summary
-    print(
-        f"{s['scenario']} ({'filtered' if s['filter'] else 'unfiltered'}): "
-        f"min V = {s['min_V']:.6g} m, "
-        f"min h̃ = {s['min_h']:.6g} m, violation steps = {s['violation_steps']} of {s['steps']}"
-    )
-    for path in [out / "summary.json", out / "trajectory.npz", *files]:
-        print(f"  wrote {path}")
+    _report([run], [out / "summary.json", out / "trajectory.npz", *files])
     return 0
+
+
+def _report(runs: list[Run], paths: list[Path]) -> None:
+    for run in runs:
+        s = run.summary
+        print(
+            f"{s['scenario']} {'filtered' if s['filter'] else 'unfiltered'}: "
+            f"min V = {s['min_V']:.6g} m, min h̃ = {s['min_h']:.6g} m, "
+            f"violation steps = {s['violation_steps']} of {s['steps']}"
+        )
+    for path in paths:
+        print(f"  wrote {path}")
 
 
 def compare(args: argparse.Namespace) -> int:
@@ -129,14 +134,7 @@ def compare(args: argparse.Namespace) -> int:
         save_run(run, out / name)
         runs.append(run)
     files = _media(args, runs, out)
-    for run in runs:
-        s = run.summary
-        print(
-            f"{s['scenario']} {'filtered' if s['filter'] else 'unfiltered'}: "
-            f"min V = {s['min_V']:.6g} m, violation steps = {s['violation_steps']}"
-        )
-    for path in [out / "unfiltered", out / "filtered", *files]:
-        print(f"  wrote {path}")
+    _report(runs, [out / "unfiltered", out / "filtered", *files])
     return 0
 
 

@@ -8,6 +8,7 @@ import qpsolvers
 
 from mjcbf.safety.qp import (
     QP,
+    DaqpQP,
     OsqpQP,
     QpsolversQP,
     build_qp,
@@ -74,9 +75,10 @@ def test_safe_nominal_comes_back_unchanged(rng: np.random.Generator) -> None:
     np.testing.assert_array_equal(project_halfspace_box(u_hat, L, b, lo, hi).u, u_hat)
 
 
-def test_osqp_several_rows_and_bounds_equal_a_qp_solver(rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("name", ["daqp", "osqp"])
+def test_several_rows_and_bounds_equal_a_qp_solver(name: str, rng: np.random.Generator) -> None:
     nu, m = 3, 5
-    solver = OsqpQP(nu, m, bounded=True)
+    solver = DaqpQP(nu) if name == "daqp" else OsqpQP(nu, m, bounded=True)
     for _ in range(30):
         u_hat = rng.normal(size=nu) * 2
         L = rng.normal(size=(m, nu))
@@ -94,7 +96,7 @@ def test_infeasible_rows_give_finite_best_effort_and_say_so() -> None:
     L = np.array([[1.0, 0.0], [-1.0, 0.0]])
     b = np.array([0.5, 0.5])  # u1 ≥ 0.5 and u1 ≤ −0.5: impossible
     qp = build_qp(u_hat, L, b, np.full(2, -1.0), np.full(2, 1.0))
-    for solver in (OsqpQP(2, 2, bounded=True), QpsolversQP(REFERENCE_SOLVER)):
+    for solver in (DaqpQP(2), OsqpQP(2, 2, bounded=True), QpsolversQP(REFERENCE_SOLVER)):
         sol = solver.solve(qp)
         assert np.all(np.isfinite(sol.u)) and not sol.feasible
         assert sol.slack == pytest.approx(row_slack(qp, sol.u)) and sol.slack >= 0.5 - 1e-6

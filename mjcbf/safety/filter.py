@@ -15,6 +15,7 @@ from mjcbf.safety.barriers import BarrierRow, Obstacle, check_obstacles
 from mjcbf.safety.dynamics import PointDynamics
 from mjcbf.safety.qp import (
     QP,
+    DaqpQP,
     OsqpQP,
     QpsolversQP,
     Solution,
@@ -30,6 +31,7 @@ Alpha = float | Callable[[float], float]
 Bounds = (
     str | tuple[Sequence[float] | NDArray[np.float64], Sequence[float] | NDArray[np.float64]] | None
 )
+MultiRowSolver = DaqpQP | OsqpQP | QpsolversQP
 DISCRETIZATIONS = ("continuous", "sampled")
 _RELINEARIZE = 1e-4  # [ctrl units] re-linearize the sampled-data row when u moved further
 
@@ -103,8 +105,8 @@ class CBFFilter:
     Each obstacle gives one row ``L u + a + α(h̃) ≥ 0`` of the time-headway CBF (Eqs. 8-13);
     the filter solves Eq. 15, ``min ‖u − û‖²`` over those rows and the ctrl bounds. One row is
     solved exactly in closed form (a projection; with bounds, an exact 1-D search over its KKT
-    multiplier); several rows with OSQP (one problem, updated and warm-started), or with any
-    solver qpsolvers knows when ``solver`` names one.
+    multiplier); several rows with DAQP (a dual active-set method: exact, ~10 µs here), with
+    OSQP (one problem, updated and warm-started) or with any solver qpsolvers knows.
 
     Args:
         model: MuJoCo model; its actuators must be affine in ctrl (refused otherwise).
@@ -113,7 +115,8 @@ class CBFFilter:
         time_headway: τ_d of Eq. 8 [s] (1.8 in the paper).
         alpha: Gain γ of α(h̃) = γ h̃ [1/s], or an extended class-K callable.
         ctrl_bounds: "auto" (the model's ctrlrange where limited), None, or (lo, hi).
-        solver: "auto" (closed form for one row, OSQP otherwise), "osqp", or a qpsolvers name.
+        solver: "auto" (closed form for one row, DAQP otherwise), "osqp" (one persistent,
+            warm-started OSQP problem), or any solver name qpsolvers knows (rebuilt each call).
         discretization: "continuous" (the paper's condition dh̃/dt + α(h̃) ≥ 0 at the sample) or
             "sampled" (h̃(x_{k+1}(u)) ≥ h̃ − T α(h̃) on MuJoCo's own prediction of the next
             control period, see ``mjcbf.safety.sampled``).
@@ -163,9 +166,13 @@ class CBFFilter:
         m = len(self.obstacles)
         self._closed_form = solver == "auto"
         self._full_solver: OsqpQP | None = None
+        self._single_row = self._closed_form and m == 1 and discretization == "continuous"
         self._last_u: Array | None = None
-        if solver in ("auto", "osqp"):
-            self._qp_solver: OsqpQP | QpsolversQP = OsqpQP(self.nu, m, self.bounds is not None)
+        self._qp_solver: MultiRowSolver
+        if solver == "auto":
+            self._qp_solver = DaqpQP(self.nu)
+        elif solver == "osqp":
+            self._qp_solver = OsqpQP(self.nu, m, self.bounds is not None)
         else:
             self._qp_solver = QpsolversQP(solver)
 
@@ -203,9 +210,18 @@ class CBFFilter:
     def filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
         """The safe ctrl closest to ``u_nominal``; ``data`` must be current (``mj_forward``)."""
         u_hat = np.asarray(u_nominal, dtype=np.float64)
-        if u_hat.shape != (self.nu,) or not np.all(np.isfinite(u_hat)):
+        if u_hat.shape != (self.nu,) or not np.isfinite(u_hat).all():
             raise InvalidActionError(
                 f"u_nominal must be {self.nu} finite numbers, got {np.asarray(u_nominal)!r}"
+            )
+        if self._single_row:  # the paper's case: one obstacle, continuous, solved exactly
+            (obstacle,) = self.obstacles
+            row = obstacle.row(self.dynamics.evaluate(data), self.tau_d)
+            b = -(row.a + self.alpha(row.h))
+            if self.bounds is None:
+                return _result(u_hat, project_halfspace(u_hat, row.L, b), row.h, row.V)
+            return _result(
+                u_hat, project_halfspace_box(u_hat, row.L, b, *self.bounds), row.h, row.V
             )
         # Sampled-data rows are linearized where the answer is expected: at the previous answer
         # (the filter's answer moves little between control periods), else at û clipped.
@@ -217,25 +233,8 @@ class CBFFilter:
             # answer, so that what remains is quadratic in the (small) change of the answer.
             qp, rows = self.build_qp(data, u_hat, solution.u)
             solution = self._solve(qp)
-        u = solution.u
-        self._last_u = u if self._prediction is not None else None
-        correction = math.dist(u.tolist(), u_hat.tolist())
-        active = correction > 0.0
-        if not solution.feasible:
-            status = "infeasible"
-        else:
-            status = "filtered" if active else "nominal"
-        return FilterResult(
-            u=u,
-            active=active,
-            h=min(row.h for row in rows),
-            V=min(row.V for row in rows),
-            correction=correction,
-            feasible=solution.feasible,
-            status=status,
-            slack=solution.slack,
-            solver=solution.solver,
-        )
+        self._last_u = solution.u if self._prediction is not None else None
+        return _result(u_hat, solution, min(r.h for r in rows), min(r.V for r in rows))
 
     def _clip(self, u: Array) -> Array:
         """u clipped to the ctrl bounds (u itself when unbounded)."""
@@ -249,13 +248,13 @@ class CBFFilter:
         solution = self._solve_rows(primary, self._qp_solver)
         if qp.b.size == m or row_slack(qp, solution.u) <= 0.0:
             return solution
-        if isinstance(self._qp_solver, QpsolversQP):
+        if not isinstance(self._qp_solver, OsqpQP):  # shape-agnostic solvers
             return self._solve_rows(qp, self._qp_solver)
         if self._full_solver is None:
             self._full_solver = OsqpQP(self.nu, qp.b.size, self.bounds is not None)
         return self._solve_rows(qp, self._full_solver)
 
-    def _solve_rows(self, qp: QP, solver: OsqpQP | QpsolversQP) -> Solution:
+    def _solve_rows(self, qp: QP, solver: MultiRowSolver) -> Solution:
         if self._closed_form and qp.b.size == 1:  # exact; returns û itself when it is safe
             if qp.lo is None or qp.hi is None:
                 return project_halfspace(qp.u_nominal, qp.L[0], float(qp.b[0]))
@@ -263,6 +262,23 @@ class CBFFilter:
         if _nominal_is_safe(qp):
             return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
         return solver.solve(qp)
+
+
+def _result(u_hat: Array, solution: Solution, h: float, V: float) -> FilterResult:
+    correction = math.dist(solution.u.tolist(), u_hat.tolist())
+    active = correction > 0.0
+    status = ("filtered" if active else "nominal") if solution.feasible else "infeasible"
+    return FilterResult(
+        u=solution.u,
+        active=active,
+        h=h,
+        V=V,
+        correction=correction,
+        feasible=solution.feasible,
+        status=status,
+        slack=solution.slack,
+        solver=solution.solver,
+    )
 
 
 def _nominal_is_safe(qp: QP) -> bool:

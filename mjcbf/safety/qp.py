@@ -150,6 +150,54 @@ _OSQP_INFEASIBLE = {
 _INF = 1e30
 
 
+def normalize_rows(qp: QP) -> QP:
+    """The same QP with every row scaled to unit norm: the same feasible set, better conditioned
+    (the sampled-data V rows are ~1e-5 the size of the h̃ rows)."""
+    norms = np.linalg.norm(qp.L, axis=1)
+    scale = 1.0 / np.where(norms > np.sqrt(NORM_EPS), norms, 1.0)
+    return qp._replace(L=qp.L * scale[:, None], b=qp.b * scale)
+
+
+class DaqpQP:
+    """Several rows and/or bounds with DAQP, a dual active-set solver: exact (the active set is
+    identified, then solved as equations) and fast for the small dense QPs of a filter.
+
+    When the hard problem is infeasible it solves ``min ‖u − û‖² + ρ‖s‖²`` s.t. ``L u + s ≥ b``,
+    ``s ≥ 0`` and the bounds, and reports ``feasible=False``.
+    """
+
+    def __init__(self, nu: int) -> None:
+        import daqp
+
+        self.nu = nu
+        self._solve_qp = daqp.solve
+
+    def _run(self, H: Array, f: Array, A: Array, lo: Array, hi: Array) -> Array | None:
+        x, _, exitflag, _ = self._solve_qp(H, f, A, hi, lo, np.zeros(lo.size, dtype=np.int32))
+        return np.asarray(x, dtype=np.float64) if exitflag > 0 else None
+
+    def solve(self, qp: QP) -> Solution:
+        scaled = normalize_rows(qp)
+        nu, m = self.nu, qp.b.size
+        lo = np.full(nu, -_INF) if qp.lo is None else qp.lo
+        hi = np.full(nu, _INF) if qp.hi is None else qp.hi
+        lower = np.concatenate([lo, scaled.b])
+        upper = np.concatenate([hi, np.full(m, _INF)])
+        x = self._run(np.eye(nu), -qp.u_nominal, scaled.L, lower, upper)
+        if x is not None:
+            return _result(qp, np.clip(x, lo, hi), "daqp")
+        H = np.diag(np.concatenate([np.ones(nu), np.full(m, SLACK_WEIGHT)]))
+        f = np.concatenate([-qp.u_nominal, np.zeros(m)])
+        A = np.hstack([scaled.L, np.eye(m)])
+        lower = np.concatenate([lo, np.zeros(m), scaled.b])
+        upper = np.concatenate([hi, np.full(m, _INF), np.full(m, _INF)])
+        x = self._run(H, f, A, lower, upper)
+        if x is None:
+            return _fallback(qp, "daqp")
+        sol = _result(qp, np.clip(x[:nu], lo, hi), "daqp")
+        return sol._replace(feasible=sol.feasible and sol.slack == 0.0)
+
+
 def _dense_csc(n_rows: int, n_cols: int) -> sparse.csc_matrix:
     """A CSC matrix whose every entry is stored (so ``update(Ax=...)`` keeps its pattern)."""
     indptr = np.arange(0, n_rows * (n_cols + 1), n_rows)
@@ -209,12 +257,8 @@ class OsqpQP:
         return A.ravel(order="F"), np.concatenate(lower), np.concatenate(upper)
 
     def solve(self, qp: QP) -> Solution:
-        """Solve with every row scaled to unit norm (same feasible set, better conditioned: the
-        sampled-data V rows are ~1e-5 the size of the h̃ rows); slack is in the rows' own units."""
-        norms = np.linalg.norm(qp.L, axis=1)
-        scale = 1.0 / np.where(norms > np.sqrt(NORM_EPS), norms, 1.0)
-        scaled = qp._replace(L=qp.L * scale[:, None], b=qp.b * scale)
-        sol = self._solve_scaled(scaled)
+        """Solve with every row scaled to unit norm; slack is in the rows' own units."""
+        sol = self._solve_scaled(normalize_rows(qp))
         return _result(qp, sol.u, sol.solver)._replace(feasible=sol.feasible)
 
     def _solve_scaled(self, qp: QP) -> Solution:
