@@ -59,7 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench_sub = bench.add_subparsers(dest="benchmark", required=True)
     for name in BENCHMARKS:
         module = importlib.import_module(f"mjcbf.bench.{name}")
-        module.add_arguments(bench_sub.add_parser(name, help=module.__doc__.splitlines()[0]))
+        summary = (module.__doc__ or name).splitlines()[0]
+        module.add_arguments(bench_sub.add_parser(name, help=summary))
     demo = sub.add_parser("demo", help="compare both paper scenarios into --out (make demo)")
     demo.add_argument("--out", type=Path, default=Path("out"))
     demo.add_argument("--quiet", action="store_true")

@@ -70,7 +70,7 @@ def test_safe_nominal_comes_back_unchanged(rng: np.random.Generator) -> None:
     u_hat = rng.normal(size=3)
     L = rng.normal(size=3)
     b = float(L @ u_hat) - 0.1
-    assert project_halfspace(u_hat, L, b).u is u_hat
+    np.testing.assert_array_equal(project_halfspace(u_hat, L, b).u, u_hat)
     lo, hi = np.full(3, -5.0), np.full(3, 5.0)
     np.testing.assert_array_equal(project_halfspace_box(u_hat, L, b, lo, hi).u, u_hat)
 

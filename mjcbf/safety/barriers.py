@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidParameterError
+from mjcbf.safety import kernels
 from mjcbf.safety.dynamics import PointState
 
 Array = NDArray[np.float64]
@@ -77,14 +78,14 @@ class Sphere:
         object.__setattr__(self, "center", tuple(center.tolist()))
         object.__setattr__(self, "radius", radius)
 
-    def surface(self, p: Sequence[float]) -> tuple[float, list[float], float]:
-        """(V, n, 1/d): distance V = d − δ_o [m], outward unit normal n = (p − y_o)/d, and the
-        curvature 1/d [1/m] of the level set through p (n is arbitrary at the centre)."""
+    def surface(self, p: Sequence[float]) -> tuple[float, list[float]]:
+        """(V, n): distance V = d − δ_o [m] and outward unit normal n = (p − y_o)/d, d = ‖p − y_o‖
+        (n is arbitrary at the centre)."""
         e = [pi - ci for pi, ci in zip(p, self.center, strict=False)]
         d = math.sqrt(sum(ei * ei for ei in e))
         if d < _MIN_DISTANCE:
-            return -self.radius, [1.0] + [0.0] * (len(e) - 1), 1.0 / _MIN_DISTANCE
-        return d - self.radius, [ei / d for ei in e], 1.0 / d
+            return -self.radius, [1.0] + [0.0] * (len(e) - 1)
+        return d - self.radius, [ei / d for ei in e]
 
     def distance(self, p: Array) -> float:
         """V(p) = ‖p − y_o‖ − δ_o [m] (Sec. 3.1)."""
@@ -96,7 +97,7 @@ class Sphere:
 
     def row(self, s: PointState, tau_d: float) -> BarrierRow:
         """The row (L, a, h̃, V) at the state ``s`` with time headway ``tau_d`` [s]."""
-        return _row(self, s, tau_d)
+        return barrier_rows(pack_obstacles((self,)), s, tau_d)[0]
 
 
 @dataclass(frozen=True)
@@ -123,10 +124,10 @@ class HalfSpace:
         object.__setattr__(self, "normal", tuple((normal / norm).tolist()))
         object.__setattr__(self, "offset", float(self.offset))
 
-    def surface(self, p: Sequence[float]) -> tuple[float, list[float], float]:
-        """(V, n, 0): V = nᵀp − o [m], the unit normal n, and zero curvature."""
+    def surface(self, p: Sequence[float]) -> tuple[float, list[float]]:
+        """(V, n): V = nᵀp − o [m] and the unit normal n."""
         V = sum(ni * pi for ni, pi in zip(self.normal, p, strict=False)) - self.offset
-        return V, list(self.normal), 0.0
+        return V, list(self.normal)
 
     def distance(self, p: Array) -> float:
         """V(p) = nᵀp − o [m]."""
@@ -138,7 +139,7 @@ class HalfSpace:
 
     def row(self, s: PointState, tau_d: float) -> BarrierRow:
         """The row (L, a, h̃, V); no curvature term for a plane."""
-        return _row(self, s, tau_d)
+        return barrier_rows(pack_obstacles((self,)), s, tau_d)[0]
 
 
 def _dot(x: Sequence[float], y: Sequence[float]) -> float:
@@ -147,23 +148,50 @@ def _dot(x: Sequence[float], y: Sequence[float]) -> float:
 
 def _headway(obstacle: Sphere | HalfSpace, p: Array, v: Array, tau_d: float) -> float:
     """h̃ = V + τ_d nᵀv (Eqs. 8-9)."""
-    V, n, _ = obstacle.surface(p.tolist())
+    V, n = obstacle.surface(p.tolist())
     return V + tau_d * _dot(n, v.tolist())
 
 
-def _row(obstacle: Sphere | HalfSpace, s: PointState, tau_d: float) -> BarrierRow:
-    """L = τ_d nᵀJM⁻¹B, a = V̇ + τ_d [κ + nᵀJ̇q̇ + nᵀJM⁻¹c], κ = (‖ṗ‖² − V̇²)/d (Eqs. 9-13).
+class PackedObstacles(NamedTuple):
+    """Obstacles as arrays for :func:`mjcbf.safety.kernels.barrier_rows`.
 
-    Plain floats: for the 2-3 numbers involved this is several times faster than numpy."""
-    V, n, inv_d = obstacle.surface(s.p.tolist())
-    k = len(n)
-    v = s.v.tolist()[:k]
-    Vdot = _dot(n, v)  # Eq. 9
-    curvature = (_dot(v, v) - Vdot * Vdot) * inv_d  # first two terms of Eq. 11
-    drift = curvature + _dot(n, s.jdot_qdot.tolist()) + _dot(n, s.JMinvc.tolist())
-    columns = s.JMinvB.tolist()[:k]
-    L = [tau_d * sum(n[j] * columns[j][i] for j in range(k)) for i in range(len(columns[0]))]
-    return BarrierRow(L=np.array(L), a=Vdot + tau_d * drift, h=V + tau_d * Vdot, V=V)
+    Attributes:
+        kinds: ``kernels.SPHERE`` or ``kernels.HALFSPACE``. Shape (m,).
+        geoms: Centre y_o [m] or unit normal n, zero-padded to 3. Shape (m, 3).
+        dims: 2 (x-y plane) or 3. Shape (m,).
+        sizes: Radius δ_o or offset o [m]. Shape (m,).
+    """
+
+    kinds: NDArray[np.int64]
+    geoms: Array
+    dims: NDArray[np.int64]
+    sizes: Array
+
+
+def pack_obstacles(obstacles: Sequence[Sphere | HalfSpace]) -> PackedObstacles:
+    """Pack Sphere/HalfSpace obstacles into arrays (once, at construction)."""
+    m = len(obstacles)
+    packed = PackedObstacles(
+        kinds=np.zeros(m, dtype=np.int64),
+        geoms=np.zeros((m, 3)),
+        dims=np.zeros(m, dtype=np.int64),
+        sizes=np.zeros(m),
+    )
+    for i, o in enumerate(obstacles):
+        geom = o.center if isinstance(o, Sphere) else o.normal
+        packed.kinds[i] = kernels.SPHERE if isinstance(o, Sphere) else kernels.HALFSPACE
+        packed.geoms[i, : len(geom)] = geom
+        packed.dims[i] = len(geom)
+        packed.sizes[i] = o.radius if isinstance(o, Sphere) else o.offset
+    return packed
+
+
+def barrier_rows(packed: PackedObstacles, s: PointState, tau_d: float) -> list[BarrierRow]:
+    """The rows (L, a, h̃, V) of every packed obstacle at the state ``s`` (Eqs. 8-13)."""
+    m, nu = packed.kinds.shape[0], s.JMinvB.shape[1]
+    L, a, h, V = np.zeros((m, nu)), np.zeros(m), np.zeros(m), np.zeros(m)
+    kernels.barrier_rows(s.p, s.v, s.jdot_qdot, s.JMinvB, s.JMinvc, *packed, tau_d, L, a, h, V)
+    return [BarrierRow(L=L[i], a=float(a[i]), h=float(h[i]), V=float(V[i])) for i in range(m)]
 
 
 Obstacle = Sphere | HalfSpace

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mjcbf.errors import UnknownNameError, UnsupportedModelError
+from mjcbf.safety import kernels
 
 Array = NDArray[np.float64]
 
@@ -159,13 +160,13 @@ class PointDynamics:
         self.body = int(model.site_bodyid[self.id]) if self.kind == "site" else self.id
         self.actuators = ActuatorMap(model)
         nv, nu = model.nv, model.nu
-        self._jacs = np.zeros((6, nv))  # rows: J, then J̇ (mj_jacDot)
-        self._jacp, self._jacdot = self._jacs[:3], self._jacs[3:]
+        self.jacs = np.zeros((6, nv))  # rows: J, then J̇ (mj_jacDot)
+        self._jacp, self._jacdot = self.jacs[:3], self.jacs[3:]
         self._rhs = np.zeros((nu + 1, nv))  # rows: Bᵀ (set once when B is constant), then c
         self._rhs[:nu] = (
             self.actuators.B(mujoco.MjData(model)).T if self.actuators.constant else 0.0
         )
-        self._sol = np.zeros((nu + 1, nv))
+        self.sol = np.zeros((nu + 1, nv))  # M⁻¹ [Bᵀ; cᵀ], by mj_solveM
         self._nu = nu
 
     def position(self, data: mujoco.MjData) -> Array:
@@ -180,10 +181,11 @@ class PointDynamics:
             mujoco.mj_jacBody(self.model, data, self._jacp, None, self.id)
         return self._jacp
 
-    def evaluate(self, data: mujoco.MjData) -> PointState:
-        """Everything the barriers need at the current state (valid after ``mj_forward``)."""
-        m, nu, rhs, jacs = self.model, self._nu, self._rhs, self._jacs
-        p = self.position(data).copy()
+    def prepare(self, data: mujoco.MjData) -> Array:
+        """Run the MuJoCo queries into the reused buffers ``jacs`` (J, J̇) and ``sol``
+        (M⁻¹[Bᵀ; cᵀ]); return p [m] (a view). Valid after ``mj_forward``."""
+        m, nu, rhs = self.model, self._nu, self._rhs
+        p = self.position(data)
         self.jacobian(data)  # into jacs[:3]
         mujoco.mj_jacDot(m, data, self._jacdot, None, p, self.body)  # into jacs[3:]
         if not self.actuators.constant:
@@ -192,9 +194,15 @@ class PointDynamics:
         np.subtract(data.qfrc_smooth, data.qfrc_actuator, out=c)
         if self.actuators.has_bias:
             c += self.actuators.c_act(data)
-        mujoco.mj_solveM(m, data, self._sol, rhs)
-        JMinv = self._jacp @ self._sol.T  # (3, nu + 1): columns J M⁻¹ B and J M⁻¹ c
-        rates = jacs @ data.qvel  # J q̇ and J̇ q̇ in one product
-        return PointState(
-            p=p, v=rates[:3], jdot_qdot=rates[3:], JMinvB=JMinv[:, :nu], JMinvc=JMinv[:, nu]
+        mujoco.mj_solveM(m, data, self.sol, rhs)
+        return p
+
+    def evaluate(self, data: mujoco.MjData) -> PointState:
+        """Everything the barriers need at the current state (valid after ``mj_forward``)."""
+        p = self.prepare(data).copy()
+        nu = self._nu
+        s = PointState(
+            p=p, v=np.zeros(3), jdot_qdot=np.zeros(3), JMinvB=np.zeros((3, nu)), JMinvc=np.zeros(3)
         )
+        kernels.point_rates(self.jacs, data.qvel, self.sol, s.v, s.jdot_qdot, s.JMinvB, s.JMinvc)
+        return s

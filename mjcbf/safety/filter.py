@@ -11,7 +11,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidActionError, InvalidParameterError
-from mjcbf.safety.barriers import BarrierRow, Obstacle, check_obstacles
+from mjcbf.safety import kernels
+from mjcbf.safety.barriers import (
+    BarrierRow,
+    Obstacle,
+    barrier_rows,
+    check_obstacles,
+    pack_obstacles,
+)
 from mjcbf.safety.dynamics import PointDynamics
 from mjcbf.safety.qp import (
     QP,
@@ -166,7 +173,23 @@ class CBFFilter:
         m = len(self.obstacles)
         self._closed_form = solver == "auto"
         self._full_solver: OsqpQP | None = None
-        self._single_row = self._closed_form and m == 1 and discretization == "continuous"
+        self._packed = pack_obstacles(self.obstacles)
+        one_row = self._closed_form and m == 1 and discretization == "continuous"
+        # γ of a linear α(h̃) = γ h̃: the compiled one-row path; None: the general path
+        self._gain = None if callable(alpha) or not one_row else float(alpha)
+        lo, hi = self.bounds if self.bounds is not None else (np.zeros(self.nu), np.zeros(self.nu))
+        self._work = _Workspace(
+            v=np.zeros(3),
+            jdq=np.zeros(3),
+            JMinvB=np.zeros((3, self.nu)),
+            JMinvc=np.zeros(3),
+            lo=lo,
+            hi=hi,
+            L=np.zeros((1, self.nu)),
+            a=np.zeros(1),
+            h=np.zeros(1),
+            V=np.zeros(1),
+        )
         self._last_u: Array | None = None
         self._qp_solver: MultiRowSolver
         if solver == "auto":
@@ -182,8 +205,7 @@ class CBFFilter:
 
     def rows(self, data: mujoco.MjData) -> list[BarrierRow]:
         """The barrier rows (L, a, h̃, V) at the current state (valid after ``mj_forward``)."""
-        state = self.dynamics.evaluate(data)
-        return [obstacle.row(state, self.tau_d) for obstacle in self.obstacles]
+        return barrier_rows(self._packed, self.dynamics.evaluate(data), self.tau_d)
 
     def build_qp(
         self, data: mujoco.MjData, u_nominal: Array, u_ref: Array | None = None
@@ -214,15 +236,8 @@ class CBFFilter:
             raise InvalidActionError(
                 f"u_nominal must be {self.nu} finite numbers, got {np.asarray(u_nominal)!r}"
             )
-        if self._single_row:  # the paper's case: one obstacle, continuous, solved exactly
-            (obstacle,) = self.obstacles
-            row = obstacle.row(self.dynamics.evaluate(data), self.tau_d)
-            b = -(row.a + self.alpha(row.h))
-            if self.bounds is None:
-                return _result(u_hat, project_halfspace(u_hat, row.L, b), row.h, row.V)
-            return _result(
-                u_hat, project_halfspace_box(u_hat, row.L, b, *self.bounds), row.h, row.V
-            )
+        if self._gain is not None:  # the paper's case: one row, α linear, solved exactly
+            return self._filter_one_row(data, u_hat, self._gain)
         # Sampled-data rows are linearized where the answer is expected: at the previous answer
         # (the filter's answer moves little between control periods), else at û clipped.
         u_ref = self._clip(u_hat) if self._last_u is None else self._last_u
@@ -235,6 +250,37 @@ class CBFFilter:
             solution = self._solve(qp)
         self._last_u = solution.u if self._prediction is not None else None
         return _result(u_hat, solution, min(r.h for r in rows), min(r.V for r in rows))
+
+    def _filter_one_row(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
+        """The hot path: MuJoCo queries, then one compiled kernel for the row and projection."""
+        w, dyn = self._work, self.dynamics
+        p = dyn.prepare(data)
+        u = np.empty(self.nu)
+        feasible, slack = kernels.filter_one_row(
+            p,
+            dyn.jacs,
+            data.qvel,
+            dyn.sol,
+            w.v,
+            w.jdq,
+            w.JMinvB,
+            w.JMinvc,
+            *self._packed,
+            self.tau_d,
+            gain,
+            u_hat,
+            w.lo,
+            w.hi,
+            self.bounds is not None,
+            w.L,
+            w.a,
+            w.h,
+            w.V,
+            u,
+        )
+        solver = "closed_form" if self.bounds is None else "closed_form_box"
+        solution = Solution(u=u, feasible=bool(feasible), slack=float(slack), solver=solver)
+        return _result(u_hat, solution, float(w.h[0]), float(w.V[0]))
 
     def _clip(self, u: Array) -> Array:
         """u clipped to the ctrl bounds (u itself when unbounded)."""
@@ -262,6 +308,21 @@ class CBFFilter:
         if _nominal_is_safe(qp):
             return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
         return solver.solve(qp)
+
+
+class _Workspace(NamedTuple):
+    """Buffers of the compiled one-row path, allocated once."""
+
+    v: Array
+    jdq: Array
+    JMinvB: Array
+    JMinvc: Array
+    lo: Array
+    hi: Array
+    L: Array
+    a: Array
+    h: Array
+    V: Array
 
 
 def _result(u_hat: Array, solution: Solution, h: float, V: float) -> FilterResult:

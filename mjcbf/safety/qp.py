@@ -20,11 +20,11 @@ from numpy.typing import NDArray
 from scipy import sparse
 
 from mjcbf.errors import UnknownNameError
+from mjcbf.safety import kernels
 
 Array = NDArray[np.float64]
 
 NORM_EPS = 1e-12  # ‖L‖² below this counts as L = 0 (erratum 5): the row cannot be steered
-_STEER_EPS = 1e-6  # |L_i| below this: coordinate i does not steer the row (√NORM_EPS)
 FEASIBILITY_TOL = 1e-7  # [m/s] a row holds when L u − b ≥ −FEASIBILITY_TOL
 SLACK_WEIGHT = 1e6  # weight ρ of the squared slack that relaxes infeasible rows
 
@@ -75,64 +75,18 @@ def _result(qp: QP, u: Array, solver: str) -> Solution:
 def project_halfspace(u_nominal: Array, L: Array, b: float) -> Solution:
     """Exact solution of one row, no bounds (Eq. 14 as a projection):
     u = û + max(0, b − L û) Lᵀ/‖L‖². With ‖L‖ ≈ 0 (erratum 5) u = û, feasible iff b ≤ 0."""
-    gap = b - float(L @ u_nominal)
-    if gap <= 0.0:
-        return Solution(u=u_nominal, feasible=True, slack=0.0, solver="closed_form")
-    norm2 = float(L @ L)
-    if norm2 <= NORM_EPS:
-        return Solution(u=u_nominal, feasible=False, slack=gap, solver="closed_form")
-    return Solution(u=u_nominal + (gap / norm2) * L, feasible=True, slack=0.0, solver="closed_form")
+    u = np.empty_like(u_nominal)
+    feasible, slack = kernels.project_halfspace(u_nominal, L, b, u)
+    return Solution(u=u, feasible=bool(feasible), slack=float(slack), solver="closed_form")
 
 
 def project_halfspace_box(u_nominal: Array, L: Array, b: float, lo: Array, hi: Array) -> Solution:
-    """Exact solution of one row with box bounds.
-
-    By the KKT conditions the minimizer is ``u(λ) = clip(û + λ L, lo, hi)`` for the least λ ≥ 0
-    with ``L u(λ) ≥ b``. ``g(λ) = L u(λ)`` is piecewise linear and non-decreasing; its slope is
-    Σ L_i² over the coordinates inside the box, and changes where a coordinate enters or leaves
-    it. Sweeping those events in order finds λ exactly. When even the box corner that maximizes
-    L u misses b, that corner is returned (the least violation) with ``feasible=False``.
-    Plain floats: nu is small, and this is the filter's hot path.
-    """
-    uh, Ll, lo_l, hi_l = u_nominal.tolist(), L.tolist(), lo.tolist(), hi.tolist()
-    u0 = [min(max(x, a), c) for x, a, c in zip(uh, lo_l, hi_l, strict=True)]
-    value = sum(li * ui for li, ui in zip(Ll, u0, strict=True))
-    if value >= b:
-        return Solution(u=np.array(u0), feasible=True, slack=0.0, solver="closed_form_box")
-    steer = [abs(li) > _STEER_EPS for li in Ll]
-    corner = [
-        (c if li > 0.0 else a) if st else x
-        for li, st, x, a, c in zip(Ll, steer, u0, lo_l, hi_l, strict=True)
-    ]
-    best = sum(li * ui for li, ui in zip(Ll, corner, strict=True))
-    if best < b:
-        return Solution(
-            u=np.array(corner), feasible=False, slack=b - best, solver="closed_form_box"
-        )
-    # Events (λ, change of slope): coordinate i moves as û_i + λ L_i, free while inside the box.
-    events: list[tuple[float, float]] = []
-    slope = 0.0
-    for li, st, x, a, c in zip(Ll, steer, uh, lo_l, hi_l, strict=True):
-        if not st:
-            continue
-        enter, leave = ((a - x) / li, (c - x) / li) if li > 0.0 else ((c - x) / li, (a - x) / li)
-        w = li * li
-        if enter > 0.0:
-            events.append((enter, w))
-        elif leave > 0.0:
-            slope += w  # free from λ = 0
-        if leave > 0.0:
-            events.append((leave, -w))
-    events.sort()
-    lam = 0.0
-    for at, change in events:
-        reach = value + slope * (at - lam)
-        if reach >= b:
-            break
-        value, lam, slope = reach, at, slope + change
-    lam += (b - value) / slope if slope > 0.0 else 0.0  # slope 0 only through round-off
-    u = np.clip(u_nominal + lam * L, lo, hi)
-    return Solution(u=u, feasible=True, slack=max(0.0, b - float(L @ u)), solver="closed_form_box")
+    """Exact solution of one row with box bounds (see ``kernels.project_halfspace_box``): the
+    least λ ≥ 0 with L clip(û + λL) ≥ b, found by sweeping where coordinates meet the box. When
+    even the best corner of the box misses b, that corner is returned with ``feasible=False``."""
+    u = np.empty_like(u_nominal)
+    feasible, slack = kernels.project_halfspace_box(u_nominal, L, b, lo, hi, u)
+    return Solution(u=u, feasible=bool(feasible), slack=float(slack), solver="closed_form_box")
 
 
 _OSQP_SETTINGS = {

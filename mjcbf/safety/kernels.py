@@ -1,0 +1,224 @@
+"""Compiled (numba) kernels of the filter's hot path: the barrier rows and the one-row QP.
+
+The rows of Eqs. 9-13 and the exact one-row projections are a few dozen flops each; in numpy
+they cost ~20 small calls (~1 µs apiece), compiled they cost well under a microsecond, so the
+filter's time is dominated by the MuJoCo queries it must make (``mj_jacSite``, ``mj_jacDot``,
+``mj_solveM``). Every kernel is a pure function of arrays; the readable entry points are
+:meth:`mjcbf.Sphere.row`, :meth:`mjcbf.HalfSpace.row` and the projections in
+:mod:`mjcbf.safety.qp`, which call these.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+SPHERE, HALFSPACE = 0, 1
+_MIN_DISTANCE = 1e-12  # [m] at a sphere's centre the normal is arbitrary: take +x
+_NORM_EPS = 1e-12  # ‖L‖² below this counts as L = 0 (erratum 5)
+_STEER_EPS = 1e-6  # |L_i| below this: coordinate i does not steer the row
+
+
+@njit(cache=True, nogil=True)
+def point_rates(jacs, qvel, sol, v, jdq, JMinvB, JMinvc):
+    """ṗ = J q̇, J̇ q̇, J M⁻¹ B and J M⁻¹ c from MuJoCo's buffers, in place.
+
+    Args:
+        jacs: J (rows 0-2) and J̇ (rows 3-5) of the point [m/rad]. Shape (6, nv).
+        qvel: q̇ [rad/s]. Shape (nv,).
+        sol: M⁻¹ [Bᵀ; cᵀ] as rows: (M⁻¹B)ᵀ, then (M⁻¹c)ᵀ. Shape (nu + 1, nv).
+        v, jdq, JMinvB, JMinvc: Outputs, shapes (3,), (3,), (3, nu), (3,).
+    """
+    nv = qvel.shape[0]
+    nu = sol.shape[0] - 1
+    for r in range(3):
+        v[r] = 0.0
+        jdq[r] = 0.0
+        JMinvc[r] = 0.0
+        for j in range(nv):
+            v[r] += jacs[r, j] * qvel[j]
+            jdq[r] += jacs[r + 3, j] * qvel[j]
+            JMinvc[r] += jacs[r, j] * sol[nu, j]
+        for c in range(nu):
+            acc = 0.0
+            for j in range(nv):
+                acc += jacs[r, j] * sol[c, j]
+            JMinvB[r, c] = acc
+
+
+@njit(cache=True, nogil=True)
+def barrier_rows(p, v, jdq, JMinvB, JMinvc, kinds, geoms, dims, sizes, tau_d, L, a, h, V):
+    """Rows ``L u + a + α(h̃) ≥ 0`` of every obstacle at the point p (Eqs. 8-13), in place.
+
+    Args:
+        p, v, jdq: p [m], ṗ [m/s], J̇q̇ [m/s²]. Shape (3,) each.
+        JMinvB, JMinvc: J M⁻¹ B [m/s² per ctrl], J M⁻¹ c [m/s²]. Shapes (3, nu), (3,).
+        kinds: SPHERE or HALFSPACE per obstacle. Shape (m,).
+        geoms: Sphere centre y_o or half-space unit normal n. Shape (m, 3).
+        dims: 2 (distances in x-y only) or 3, per obstacle. Shape (m,).
+        sizes: Sphere radius δ_o or half-space offset o [m]. Shape (m,).
+        tau_d: Time headway τ_d [s].
+        L, a, h, V: Outputs, shapes (m, nu), (m,), (m,), (m,).
+    """
+    nu = JMinvB.shape[1]
+    n = np.zeros(3)
+    for i in range(kinds.shape[0]):
+        k = dims[i]
+        n[:] = 0.0
+        inv_d = 0.0  # curvature 1/d of the level set: 0 for a plane
+        if kinds[i] == SPHERE:
+            d2 = 0.0
+            for r in range(k):
+                n[r] = p[r] - geoms[i, r]
+                d2 += n[r] * n[r]
+            d = math.sqrt(d2)
+            if d < _MIN_DISTANCE:
+                n[:] = 0.0
+                n[0] = 1.0
+                d = _MIN_DISTANCE
+            else:
+                for r in range(k):
+                    n[r] /= d
+            V[i] = d - sizes[i]  # V = ‖p − y_o‖ − δ_o
+            inv_d = 1.0 / d
+        else:
+            V[i] = -sizes[i]
+            for r in range(k):
+                n[r] = geoms[i, r]
+                V[i] += n[r] * p[r]  # V = nᵀp − o
+        Vdot = 0.0
+        vv = 0.0
+        drift = 0.0
+        for r in range(k):
+            Vdot += n[r] * v[r]  # Eq. 9
+            vv += v[r] * v[r]
+            drift += n[r] * (jdq[r] + JMinvc[r])  # nᵀ J̇q̇ + nᵀ J M⁻¹ c
+        for c in range(nu):
+            acc = 0.0
+            for r in range(k):
+                acc += n[r] * JMinvB[r, c]
+            L[i, c] = tau_d * acc  # L = τ_d nᵀ J M⁻¹ B (Eq. 13)
+        curvature = (vv - Vdot * Vdot) * inv_d  # (‖ṗ‖² − V̇²)/d (Eq. 11)
+        a[i] = Vdot + tau_d * (curvature + drift)  # Eq. 13
+        h[i] = V[i] + tau_d * Vdot  # h̃ = V + τ_d V̇ (Eq. 8)
+
+
+@njit(cache=True, nogil=True)
+def project_halfspace(u_hat, L, b, u):
+    """u = û + max(0, b − L û) Lᵀ/‖L‖² into ``u``; returns (feasible, slack). ‖L‖ ≈ 0: u = û."""
+    gap = b
+    norm2 = 0.0
+    for i in range(u_hat.shape[0]):
+        gap -= L[i] * u_hat[i]
+        norm2 += L[i] * L[i]
+        u[i] = u_hat[i]
+    if gap <= 0.0:
+        return True, 0.0
+    if norm2 <= _NORM_EPS:
+        return False, gap
+    for i in range(u_hat.shape[0]):
+        u[i] += gap / norm2 * L[i]
+    return True, 0.0
+
+
+@njit(cache=True, nogil=True)
+def project_halfspace_box(u_hat, L, b, lo, hi, u):
+    """Exact min ‖u − û‖² s.t. L u ≥ b, lo ≤ u ≤ hi, into ``u``; returns (feasible, slack).
+
+    KKT: u(λ) = clip(û + λL, lo, hi) for the least λ ≥ 0 with g(λ) = L u(λ) ≥ b. g is piecewise
+    linear and non-decreasing, with slope Σ L_i² over the coordinates inside the box; sweeping
+    the points where coordinates enter or leave the box finds λ exactly. If the best corner of
+    the box misses b, that corner is returned (the least violation) with feasible = False.
+    """
+    nu = u_hat.shape[0]
+    value = 0.0
+    for i in range(nu):
+        u[i] = min(max(u_hat[i], lo[i]), hi[i])
+        value += L[i] * u[i]
+    if value >= b:
+        return True, 0.0
+    best = 0.0
+    for i in range(nu):
+        if abs(L[i]) > _STEER_EPS:
+            best += L[i] * (hi[i] if L[i] > 0.0 else lo[i])
+        else:
+            best += L[i] * u[i]
+    if best < b:
+        for i in range(nu):
+            if abs(L[i]) > _STEER_EPS:
+                u[i] = hi[i] if L[i] > 0.0 else lo[i]
+        return False, b - best
+    at = np.empty(2 * nu)
+    change = np.empty(2 * nu)
+    n_events = 0
+    slope = 0.0
+    for i in range(nu):
+        li = L[i]
+        if abs(li) <= _STEER_EPS:
+            continue
+        if li > 0.0:
+            enter, leave = (lo[i] - u_hat[i]) / li, (hi[i] - u_hat[i]) / li
+        else:
+            enter, leave = (hi[i] - u_hat[i]) / li, (lo[i] - u_hat[i]) / li
+        if enter > 0.0:
+            at[n_events] = enter
+            change[n_events] = li * li
+            n_events += 1
+        elif leave > 0.0:
+            slope += li * li  # free from λ = 0
+        if leave > 0.0:
+            at[n_events] = leave
+            change[n_events] = -li * li
+            n_events += 1
+    order = np.argsort(at[:n_events])
+    lam = 0.0
+    for e in order:
+        reach = value + slope * (at[e] - lam)
+        if reach >= b:
+            break
+        value, lam, slope = reach, at[e], slope + change[e]
+    if slope > 0.0:  # slope 0 only through round-off at the last event
+        lam += (b - value) / slope
+    gap = b
+    for i in range(nu):
+        u[i] = min(max(u_hat[i] + lam * L[i], lo[i]), hi[i])
+        gap -= L[i] * u[i]
+    return True, max(0.0, gap)
+
+
+@njit(cache=True, nogil=True)
+def filter_one_row(
+    p,
+    jacs,
+    qvel,
+    sol,
+    v,
+    jdq,
+    JMinvB,
+    JMinvc,
+    kinds,
+    geoms,
+    dims,
+    sizes,
+    tau_d,
+    gamma,
+    u_hat,
+    lo,
+    hi,
+    bounded,
+    L,
+    a,
+    h,
+    V,
+    u,
+):
+    """The paper's filter in one call: rows (Eqs. 8-13) with α(h̃) = γ h̃, then the exact
+    projection (Eq. 14/15), with or without the ctrl box. Returns (feasible, slack)."""
+    point_rates(jacs, qvel, sol, v, jdq, JMinvB, JMinvc)
+    barrier_rows(p, v, jdq, JMinvB, JMinvc, kinds, geoms, dims, sizes, tau_d, L, a, h, V)
+    b = -(a[0] + gamma * h[0])
+    if bounded:
+        return project_halfspace_box(u_hat, L[0], b, lo, hi, u)
+    return project_halfspace(u_hat, L[0], b, u)
