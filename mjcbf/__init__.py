@@ -1,7 +1,11 @@
 """mjcbf: Control Barrier Function safety filters for robots simulated in MuJoCo.
 
-``import mjcbf`` registers ``mjcbf/TwoLinkArm-v0``.
+``import mjcbf`` registers ``mjcbf/TwoLinkArm-v0``. It first chooses the headless OpenGL
+backend (``MUJOCO_GL``: the user's, else EGL, else OSMesa), which MuJoCo reads at its import.
 """
+# ruff: noqa: I001  (the GL choice must be imported before anything imports mujoco)
+
+import mjcbf.viz.gl  # noqa: F401
 
 from gymnasium.envs.registration import register, registry
 

@@ -1,7 +1,9 @@
 """Shared fixtures: the paper's arm, a 3-link chain with damping and gravity, random states."""
 
+# ruff: noqa: I001  (mjcbf first: it chooses the headless GL backend before mujoco loads)
 from __future__ import annotations
 
+import mjcbf  # noqa: F401
 import mujoco
 import numpy as np
 import pytest

@@ -5,17 +5,20 @@ anywhere in the process, and picks its offscreen OpenGL context from it (``egl``
 ``glx``/``glfw``). Importing this module therefore does the choosing, and ``mjcbf.viz`` imports
 it first:
 
-1. ``MUJOCO_GL`` set by the user: kept as it is (checked, so that a value that would make
-   ``import mujoco`` fail raises :class:`~mjcbf.errors.RenderingUnavailableError` with the fix).
+1. ``MUJOCO_GL`` set by the user: kept as it is. Imported before ``mujoco``, this module checks
+   it, so that a value with which ``import mujoco`` would fail (unknown, or ``osmesa`` without
+   libOSMesa) raises :class:`~mjcbf.errors.RenderingUnavailableError` with the fix instead.
 2. Unset (Linux): ``egl`` if an EGL device display can be initialized (a ~40 ms ctypes probe,
    the same calls MuJoCo makes), else ``osmesa`` if ``libOSMesa`` loads; ``os.environ`` is set
    to the choice. If neither works, ``MUJOCO_GL`` stays unset (``import mujoco`` still works)
    and :func:`require_rendering` raises with the fix.
 
 If ``mujoco`` was already imported with ``MUJOCO_GL`` unset (it then uses GLFW, which needs a
-display), :func:`require_rendering` switches MuJoCo's offscreen context class to the headless
-backend chosen here, as long as PyOpenGL has not been loaded for another platform. To avoid
-relying on that, import ``mjcbf.viz`` (or ``mjcbf.viz.gl``) before anything imports ``mujoco``.
+display), importing this module switches MuJoCo's offscreen context class to the headless backend
+chosen here, as long as PyOpenGL has not been loaded for another platform. That must happen
+before anything tries to render: after one failed GLFW attempt MuJoCo's GL loader stays broken
+for the rest of the process. To rely on none of this, import ``mjcbf.viz`` (or ``mjcbf.viz.gl``)
+before anything imports ``mujoco``.
 
 :func:`require_rendering` verifies, once per process, that a context can be made by building a
 tiny :class:`mujoco.Renderer`; on failure it raises ``RenderingUnavailableError`` naming the
@@ -100,8 +103,16 @@ def egl_problem() -> str | None:
 
     Makes the calls MuJoCo's EGL context makes first: ``eglQueryDevicesEXT``,
     ``eglGetPlatformDisplayEXT(EGL_PLATFORM_DEVICE_EXT, ...)``, ``eglInitialize``, then
-    ``eglTerminate``. About 40 ms with Mesa's llvmpipe.
+    ``eglTerminate`` (skipped once MuJoCo's EGL context holds that display). About 40 ms with
+    Mesa's llvmpipe.
     """
+    try:
+        return _egl_problem()
+    except Exception as exc:  # a broken driver stack must not break `import mjcbf.viz`
+        return f"the EGL probe failed: {type(exc).__name__}: {exc}"
+
+
+def _egl_problem() -> str | None:
     lib, error = _load_first(_EGL_LIBRARIES)
     if lib is None:
         return f"libEGL cannot be loaded ({error})"
@@ -128,7 +139,9 @@ def egl_problem() -> str | None:
     for index in range(count.value):
         display = get_display(_EGL_PLATFORM_DEVICE_EXT, devices[index], None)
         if display and lib.eglInitialize(display, None, None):
-            lib.eglTerminate(display)
+            # A device's display is a process-wide singleton: leave it be once MuJoCo uses it.
+            if getattr(sys.modules.get("mujoco.egl"), "EGL_DISPLAY", None) is None:
+                lib.eglTerminate(display)
             return None
     return f"none of the {count.value} EGL device(s) could be initialized"
 
@@ -206,7 +219,7 @@ def choose_backend(environ: dict[str, str] | None = None) -> BackendChoice:
         return BackendChoice(user.lower(), "user")
     if not sys.platform.startswith("linux"):
         return BackendChoice("", "none", ("automatic choice is only made on Linux",))
-    notes = []
+    notes: list[str] = []
     for name in HEADLESS_BACKENDS:
         problem = _problem(name)
         if problem is None:
@@ -215,29 +228,15 @@ def choose_backend(environ: dict[str, str] | None = None) -> BackendChoice:
     return BackendChoice("", "none", tuple(notes))
 
 
-def _select_at_import() -> BackendChoice:
-    choice = choose_backend()
-    if "mujoco" in sys.modules:
-        return choice  # too late for the variable: require_rendering() switches the context class
-    if choice.source == "user":
-        check_backend_name(choice.name)
-        if choice.name in HEADLESS_BACKENDS and (problem := _problem(choice.name)) is not None:
-            # Without its library, MuJoCo's import of this backend fails (osmesa: AttributeError).
-            raise RenderingUnavailableError(unavailable_message(choice.name, "user", problem))
-    elif choice.source == "auto":
-        os.environ["MUJOCO_GL"] = choice.name
-    return choice
-
-
-CHOICE: BackendChoice = _select_at_import()
-"""What this process uses; decided when this module was first imported."""
-
-_verified: str | None = None
-
-
 def _mujoco_gl_modules() -> list[Any]:
     names = ("mujoco.rendering.classic.gl_context", "mujoco.gl_context")
     return [sys.modules[name] for name in names if name in sys.modules]
+
+
+def _read_by_mujoco() -> str:
+    """``MUJOCO_GL`` as ``mujoco`` read it at its import (lower-cased; "" when unset)."""
+    modules = _mujoco_gl_modules()
+    return str(getattr(modules[0], "_MUJOCO_GL", "")) if modules else ""
 
 
 def active_backend() -> str:
@@ -261,7 +260,11 @@ def active_backend() -> str:
 
 
 def _switch_late(name: str) -> None:
-    """Point MuJoCo's offscreen context at backend ``name`` after ``mujoco`` was imported."""
+    """Point MuJoCo's offscreen context class at backend ``name`` after ``mujoco`` was imported.
+
+    Raises:
+        RenderingUnavailableError: PyOpenGL is already loaded for another platform.
+    """
     platform = os.environ.get("PYOPENGL_PLATFORM", "").lower()
     if "OpenGL" in sys.modules and platform != name:
         raise RenderingUnavailableError(
@@ -274,9 +277,44 @@ def _switch_late(name: str) -> None:
             + " Or import mjcbf.viz before mujoco and OpenGL."
         )
     context = importlib.import_module(f"mujoco.{name}").GLContext
-    for module in _mujoco_gl_modules():
+    for module in [*_mujoco_gl_modules(), sys.modules["mujoco"]]:
         module.GLContext = context
-    sys.modules["mujoco"].GLContext = context
+
+
+def _select_at_import() -> tuple[BackendChoice, str | None]:
+    """Choose the backend; returns it and, if it cannot be used, why (raised when rendering)."""
+    choice = choose_backend()
+    if "mujoco" not in sys.modules:
+        if choice.source == "user":
+            check_backend_name(choice.name)
+            if choice.name in HEADLESS_BACKENDS and (problem := _problem(choice.name)):
+                # Without its library, `import mujoco` fails for this backend (osmesa:
+                # AttributeError inside PyOpenGL): say so now, with the fix.
+                raise RenderingUnavailableError(unavailable_message(choice.name, "user", problem))
+        elif choice.source == "auto":
+            os.environ["MUJOCO_GL"] = choice.name
+        return choice, None
+    # mujoco came first. If it found MUJOCO_GL unset it chose GLFW (needs a display): switch
+    # its context class now, before anything tries to render (a failed GLFW attempt poisons
+    # MuJoCo's GL loader for the rest of the process).
+    if choice.source == "auto" and _read_by_mujoco() == "" and active_backend() != choice.name:
+        try:
+            _switch_late(choice.name)
+        except RenderingUnavailableError as exc:  # raised by require_rendering(), not here
+            return choice, str(exc)
+        except Exception as exc:  # e.g. PyOpenGL cannot load the backend's library
+            reason = f"{type(exc).__name__}: {exc}"
+            return choice, unavailable_message(choice.name, "auto", reason)
+        # Gymnasium's MujocoRenderer picks its context from the variable, at each construction.
+        os.environ["MUJOCO_GL"] = choice.name
+    return choice, None
+
+
+CHOICE, _IMPORT_PROBLEM = _select_at_import()
+"""What this process uses; decided when this module was first imported."""
+
+_verified: str | None = None
+_failure: str | None = None  # a failed check is not retried: MuJoCo's GL loader stays broken
 
 
 def _make_tiny_renderer() -> None:
@@ -300,24 +338,32 @@ def require_rendering() -> str:
         RenderingUnavailableError: No context can be made; the message names the backend, why it
             failed and the packages to install.
     """
-    global _verified
+    global _verified, _failure
     if _verified is not None:
         return _verified
+    if _failure is None:
+        try:
+            _verified = _verify()
+            return _verified
+        except RenderingUnavailableError as exc:
+            _failure = str(exc)
+    raise RenderingUnavailableError(_failure)
+
+
+def _verify() -> str:
     import mujoco  # noqa: F401  (loads the gl_context modules)
 
-    gl_modules = _mujoco_gl_modules()
-    read_by_mujoco = str(getattr(gl_modules[0], "_MUJOCO_GL", "")) if gl_modules else ""
+    if _IMPORT_PROBLEM is not None:
+        raise RenderingUnavailableError(_IMPORT_PROBLEM)
     if CHOICE.source == "none":
         raise RenderingUnavailableError(
             unavailable_message("", "none", "; ".join(CHOICE.notes) or "no backend found")
         )
     name, source = CHOICE.name, CHOICE.source
-    if CHOICE.source == "auto" and read_by_mujoco == "":
-        if active_backend() != name:
-            _switch_late(name)
-    elif read_by_mujoco != name.lower():
-        # MUJOCO_GL changed after mujoco was imported: report what mujoco really uses.
-        name, source = read_by_mujoco or "glfw", "mujoco"
+    read = _read_by_mujoco()
+    if not (source == "auto" and read == "") and read != name:
+        # MUJOCO_GL was set or changed after mujoco was imported: report what mujoco uses.
+        name, source = read or "glfw", "mujoco"
     check_backend_name(name)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -329,7 +375,6 @@ def require_rendering() -> str:
             raise RenderingUnavailableError(
                 unavailable_message(name, source, "; ".join(details))
             ) from exc
-    _verified = name
     return name
 
 

@@ -6,9 +6,14 @@ plays in real time. Each frame replays the recorded q, q̇ through ``mj_forward`
 run's model (its own ``MjData``; the run's env is left untouched), draws the end-effector trail
 (orange) and an overlay with t, h̃, V and whether the CBF filter acted since the previous frame.
 
-Shadows and multisample anti-aliasing are off by default (about 3 ms per 640x480 frame with
-Mesa's llvmpipe); ``quality=True`` turns both on. One renderer is made per run and reused for all
-its frames; frames stream into ffmpeg, so a 60 s video never sits in memory.
+Speed (Mesa llvmpipe, no GPU): the default mode turns shadows and multisample anti-aliasing off,
+draws the floor as one untextured quad with grid lines and tessellates spheres and capsules
+coarser: about 5 ms of GL and 7-8 ms of CPU per 640x480 frame on 2 cores, plus about 2.6 ms of
+ffmpeg (x264 ``ultrafast``). ``quality=True`` turns MSAA (4x) and the shadow flag on and keeps the
+textured floor and MuJoCo's tessellation: about 50 ms of CPU per frame. (The arm's asset has no
+shadow-casting light; making its overhead light cast shadows washes the floor out to white.)
+One renderer is made per run and reused for all its frames; frames stream into ffmpeg, so a 60 s
+video never sits in memory (:func:`render_frames` does hold all frames: use it for short runs).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from __future__ import annotations
 import copy
 import math
 import shutil
+import unicodedata
 from collections.abc import Iterator, Sequence
 from functools import cache
 from pathlib import Path
@@ -43,11 +49,13 @@ CAMERA = "overview"
 
 MIN_SIZE, MAX_SIZE = 16, 4096  # [px] accepted frame width and height (both even)
 _QUALITY_SAMPLES = 4  # MSAA samples with quality=True
-_QUALITY_SHADOW_SIZE = 4096  # [px] shadow map with quality=True
 _TRAIL_RGB = (255, 140, 0)
+_GHOSTS = ("reference_link1", "reference_link2")  # mocap bodies of the green reference arm
+_GHOST_DROP = 0.06  # [m] drawn this far below the arm (no z-fighting with its links)
 _TRAIL_WIDTH = 2  # [px]
 _FLOOR = "grid_floor"
-_FLOOR_RGBA = (0.87, 0.87, 0.87, 1.0)  # the mean of the checker texture's two colours
+_FLOOR_RGBA = (0.6, 0.6, 0.6, 1.0)  # lit to about the checker texture's light grey
+_FLOOR_SPECULAR = 0.1  # no bright spot on the untextured floor
 _GRID_RGBA = np.array([0.62, 0.62, 0.62, 1.0], dtype=np.float32)
 _GRID_SPACING = 0.5  # [m] the checker's square size in the asset
 _GRID_LINE_WIDTH = 1.5  # [px]
@@ -61,8 +69,11 @@ _IDLE_RGB = (190, 190, 190)
 _NEGATIVE_RGB = (255, 90, 90)
 _PANEL_SHADE = 0.35  # the overlay box keeps this fraction of the image's brightness
 _EDGE_RGB = (40, 40, 40)  # line between the two panels of a comparison video
+_FAST_SLICES, _FAST_STACKS = 12, 6  # tessellation of builtin geoms with quality=False
+_SAME_POSE = 1e-5  # [rad] a pose closer than this to the last rendered one reuses its image
+_MAX_CACHED_LINES = 64
 _CRF = 20  # H.264 constant rate factor (lower = better)
-_PRESET = "veryfast"  # x264 speed preset
+_PRESET = "ultrafast"  # x264 speed preset: 40 % less encoder time than veryfast, 3x the bytes
 
 
 # --- validation -----------------------------------------------------------------------------
@@ -210,19 +221,26 @@ def _run_label(run: Run) -> str:
     return f"{run.scenario.name} · {'filtered (CBF)' if run.config.filtered else 'unfiltered'}"
 
 
-def _plain_floor(model: mujoco.MjModel) -> list[tuple[Array, Array]]:
-    """Make the floor one untextured quad (the textured floor is most of llvmpipe's frame time).
+def _plain_floor(model: mujoco.MjModel) -> None:
+    """Make the floor one untextured quad: the textured floor is most of llvmpipe's frame time.
 
-    Returns:
-        The (start, end) points [m] of grid lines every ``_GRID_SPACING`` over the floor, to be
-        drawn as line geoms just above it.
+    (The asset's lights saturate the checker texture to white anyway; the grid lines stay.)
     """
     floor = model.geom(_FLOOR).id
+    model.geom_size[floor, 2] = max(model.geom_size[floor, :2])  # rendering grid = one quad
+    material = model.geom_matid[floor]
+    if material >= 0:  # keep the material (used by the floor only), drop its texture
+        model.mat_texid[material] = -1
+        model.mat_rgba[material] = _FLOOR_RGBA
+        model.mat_specular[material] = _FLOOR_SPECULAR
+    else:
+        model.geom_rgba[floor] = _FLOOR_RGBA
+
+
+def _grid_lines(model: mujoco.MjModel) -> list[tuple[Array, Array]]:
+    """(start, end) [m] of lines every ``_GRID_SPACING`` over the floor, drawn just above it."""
+    floor = model.geom(_FLOOR).id
     half_x, half_y = model.geom_size[floor, :2]
-    model.geom_size[floor, 2] = max(half_x, half_y)  # rendering grid spacing = one quad
-    model.geom_matid[floor] = -1
-    model.geom_rgba[floor] = _FLOOR_RGBA
-    model.geom_dataid[floor] = -1
     z = model.geom_pos[floor, 2] + 1e-3
     lines = []
     for x in np.arange(-half_x, half_x + 1e-9, _GRID_SPACING):
@@ -230,6 +248,70 @@ def _plain_floor(model: mujoco.MjModel) -> list[tuple[Array, Array]]:
     for y in np.arange(-half_y, half_y + 1e-9, _GRID_SPACING):
         lines.append((np.array([-half_x, y, z]), np.array([half_x, y, z])))
     return lines
+
+
+class _Text:
+    """Short strings drawn from cached glyph masks: FreeType rasterizes each glyph once.
+
+    PIL rasterizes every glyph at every ``draw.text``; for the overlay (5 lines, 30 frames per
+    second) that is a sixth of the frame time. Glyphs are placed by their advance widths
+    (no kerning: at most a pixel off for these strings).
+    """
+
+    def __init__(self, font: Any, size: int) -> None:
+        self.font = font
+        self.height = math.ceil(size * 1.35)  # ascent + descent of DejaVu Sans
+        self._pad = max(2, size // 4)  # room for glyphs that overhang their advance
+        self._glyphs: dict[str, tuple[NDArray[np.float32], float]] = {}
+        self._lines: dict[str, NDArray[np.float32]] = {}  # the static lines, mostly
+
+    def _glyph(self, cluster: str) -> tuple[NDArray[np.float32], float]:
+        glyph = self._glyphs.get(cluster)
+        if glyph is None:
+            advance = float(self.font.getlength(cluster))
+            image = Image.new("L", (math.ceil(advance) + 2 * self._pad, self.height), 0)
+            ImageDraw.Draw(image).text((self._pad, 0), cluster, font=self.font, fill=255)
+            glyph = (np.asarray(image, dtype=np.float32) / 255.0, advance)
+            self._glyphs[cluster] = glyph
+        return glyph
+
+    def _line(self, text: str) -> NDArray[np.float32]:
+        """Coverage of ``text`` in [0, 1]. Shape (height, width)."""
+        alpha = self._lines.get(text)
+        if alpha is not None:
+            return alpha
+        clusters: list[str] = []
+        for char in text:  # a combining mark (e.g. the tilde of h̃) joins the character before
+            if clusters and unicodedata.combining(char):
+                clusters[-1] += char
+            else:
+                clusters.append(char)
+        glyphs = [self._glyph(cluster) for cluster in clusters]
+        width = math.ceil(sum(advance for _, advance in glyphs)) + 2 * self._pad
+        alpha = np.zeros((self.height, width), dtype=np.float32)
+        pen = 0.0
+        for mask, advance in glyphs:
+            left = round(pen)
+            region = alpha[:, left : left + mask.shape[1]]
+            np.maximum(region, mask[:, : region.shape[1]], out=region)
+            pen += advance
+        if len(self._lines) >= _MAX_CACHED_LINES:
+            self._lines.clear()
+        self._lines[text] = alpha
+        return alpha
+
+    def draw(self, box: Frame, x: int, y: int, text: str, rgb: tuple[int, int, int]) -> None:
+        """Blend ``text`` in colour ``rgb`` into ``box`` with its top-left corner at (x, y) [px]."""
+        alpha = self._line(text)
+        width = alpha.shape[1]
+        x0 = x - self._pad
+        top, left = max(y, 0), max(x0, 0)
+        bottom, right = min(y + self.height, box.shape[0]), min(x0 + width, box.shape[1])
+        if bottom <= top or right <= left:
+            return
+        a = alpha[top - y : bottom - y, left - x0 : right - x0, None]
+        target = box[top:bottom, left:right]
+        target[:] = target * (1.0 - a) + np.asarray(rgb, dtype=np.float32) * a
 
 
 # --- the renderer of one run -------------------------------------------------------------------
@@ -244,22 +326,30 @@ class _Replay:
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, height)
         model.vis.quality.offsamples = _QUALITY_SAMPLES if quality else 0
-        self.grid = [] if quality else _plain_floor(model)
-        if quality:
-            model.vis.quality.shadowsize = _QUALITY_SHADOW_SIZE
-            model.light_castshadow[:] = 1
+        self.grid = _grid_lines(model)
+        if not quality:  # plain floor, coarser spheres and capsules: ~2x faster in llvmpipe
+            _plain_floor(model)
+            model.vis.quality.numslices = min(model.vis.quality.numslices, _FAST_SLICES)
+            model.vis.quality.numstacks = min(model.vis.quality.numstacks, _FAST_STACKS)
         self.model = model
         self.data = mujoco.MjData(model)
         self.data.mocap_pos[:] = run.env.data.mocap_pos  # obstacle and reference ghost
         self.data.mocap_quat[:] = run.env.data.mocap_quat
+        for name in _GHOSTS:  # below the arm's links, which lie in the same plane z = 0
+            body = model.body(name)
+            if body.mocapid[0] >= 0:
+                self.data.mocap_pos[body.mocapid[0], 2] -= _GHOST_DROP
         self.camera = model.camera(CAMERA).id
         self.renderer = mujoco.Renderer(model, height=height, width=width)
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(quality)
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = bool(quality)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False  # the model has none
         mujoco.mj_forward(model, self.data)
         self.trail = project_points(model, self.data, tip_positions(run), width, height)
         self.text_size, self.title_size = max(11, height // 28), max(12, height // 24)
         self.font, self.title_font = _font(self.text_size), _font(self.title_size)
+        self.text = _Text(self.font, self.text_size)
+        self.title = _Text(self.title_font, self.title_size)
         self.pad = max(4, height // 80)
         self.line = self.text_size + self.pad // 2
         probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
@@ -273,6 +363,8 @@ class _Replay:
             min(height, 3 * self.pad + self.title_size + 4 * self.line),
         )
         self._buffer = np.empty((height, width, 3), dtype=np.uint8)
+        self._scene_image = np.empty((height, width, 3), dtype=np.uint8)  # last MuJoCo render
+        self._rendered_q: Array | None = None  # the pose it shows [rad]
         self._trail_mask = Image.new("L", (width, height), 0)
         self._trail_draw = ImageDraw.Draw(self._trail_mask)
         self._trail_row = -1  # last trajectory row drawn into the trail mask
@@ -284,24 +376,28 @@ class _Replay:
     def frame(self, row: int, previous_row: int, fps: float) -> Frame:
         """Render trajectory row ``row``; the overlay reports the steps after ``previous_row``."""
         traj = self.run.trajectory
-        self.data.qpos[:] = traj["q"][row]
-        self.data.qvel[:] = traj["qd"][row]
-        mujoco.mj_forward(self.model, self.data)
-        self.renderer.update_scene(self.data, camera=self.camera)
-        self._add_grid()
-        image = self.renderer.render(out=self._buffer)
+        q = traj["q"][row]
+        if self._rendered_q is None or np.max(np.abs(q - self._rendered_q)) > _SAME_POSE:
+            self.data.qpos[:] = q
+            self.data.qvel[:] = traj["qd"][row]
+            mujoco.mj_forward(self.model, self.data)
+            self.renderer.update_scene(self.data, camera=self.camera)
+            self._add_grid()
+            self.renderer.render(out=self._scene_image)
+            self._rendered_q = q.copy()
+        image = self._buffer
+        np.copyto(image, self._scene_image)
         self._draw_trail(row, fps)
         image.reshape(-1, 3)[self._trail_pixels] = _TRAIL_RGB
         box_w, box_h = self.box
-        box = (image[:box_h, :box_w] * _PANEL_SHADE).astype(np.uint8)
-        pil = Image.fromarray(box)
+        box = image[:box_h, :box_w]
+        box[:] = box * _PANEL_SHADE
         acted = bool(np.any(traj["active"][previous_row + 1 : row + 1]))
-        self._draw_text(ImageDraw.Draw(pil), row, acted)
-        image[:box_h, :box_w] = np.asarray(pil)
+        self._draw_text(box, row, acted)
         return image.copy()
 
     def _add_grid(self) -> None:
-        """Grid lines on the untextured floor (fast mode): appended to the scene's geoms."""
+        """Grid lines on the floor, appended to the scene's geoms."""
         scene = self.renderer.scene
         for start, end in self.grid:
             if scene.ngeom >= scene.maxgeom:
@@ -336,28 +432,25 @@ class _Replay:
         new = (ys + y0) * self.width + (xs + x0)
         self._trail_pixels = np.union1d(self._trail_pixels, new)
 
-    def _draw_text(self, draw: ImageDraw.ImageDraw, row: int, acted: bool) -> None:
+    def _draw_text(self, box: Frame, row: int, acted: bool) -> None:
         traj = self.run.trajectory
-        pad, line = self.pad, self.line
+        pad, line, text = self.pad, self.line, self.text
         h, V = float(traj["h"][row]), float(traj["V"][row])
         x, y = pad * 2, pad
-        draw.text((x, y), _run_label(self.run), font=self.title_font, fill=_TEXT_RGB)
+        self.title.draw(box, x, y, _run_label(self.run), _TEXT_RGB)
         y += self.title_size + pad
-        draw.text((x, y), f"t = {traj['t'][row]:6.2f} s", font=self.font, fill=_TEXT_RGB)
+        text.draw(box, x, y, f"t = {traj['t'][row]:6.2f} s", _TEXT_RGB)
         y += line
-        colour = _NEGATIVE_RGB if h < 0.0 else _TEXT_RGB
-        draw.text((x, y), f"h\u0303 = {h:+.4f} m", font=self.font, fill=colour)
+        text.draw(box, x, y, f"h\u0303 = {h:+.4f} m", _NEGATIVE_RGB if h < 0.0 else _TEXT_RGB)
         y += line
-        colour = _NEGATIVE_RGB if V < 0.0 else _TEXT_RGB
-        draw.text((x, y), f"V = {V:+.4f} m", font=self.font, fill=colour)
+        text.draw(box, x, y, f"V = {V:+.4f} m", _NEGATIVE_RGB if V < 0.0 else _TEXT_RGB)
         y += line
         if not self.run.config.filtered:
-            text, colour = "CBF filter: off", _IDLE_RGB
+            text.draw(box, x, y, "CBF filter: off", _IDLE_RGB)
         elif acted:
-            text, colour = "CBF filter: acting", _ACTING_RGB
+            text.draw(box, x, y, "CBF filter: acting", _ACTING_RGB)
         else:
-            text, colour = "CBF filter: idle", _IDLE_RGB
-        draw.text((x, y), text, font=self.font, fill=colour)
+            text.draw(box, x, y, "CBF filter: idle", _IDLE_RGB)
 
 
 def _iter_frames(
@@ -406,11 +499,12 @@ def render_frames(
         fps: Frame rate [1/s].
         width: Frame width [px], even.
         height: Frame height [px], even.
-        quality: Shadows and 4x MSAA (slower); off by default.
+        quality: 4x MSAA, the shadow flag, textured floor (about 6x slower); off by default.
         progress: Show a tqdm progress bar.
 
     Returns:
-        RGB frames. Shape (n_frames, height, width, 3), uint8.
+        RGB frames. Shape (n_frames, height, width, 3), uint8. A 60 s run at 30 fps and
+        640x480 is 1.7 GB: prefer :func:`write_video` for long runs.
 
     Raises:
         InvalidParameterError: Odd or out-of-range size, or fps not > 0.
@@ -447,7 +541,7 @@ def write_video(
         fps: Frame rate [1/s].
         width: Frame width [px], even.
         height: Frame height [px], even.
-        quality: Shadows and 4x MSAA (slower); off by default.
+        quality: 4x MSAA, the shadow flag, textured floor (about 6x slower); off by default.
         progress: Show a tqdm progress bar.
 
     Returns:
@@ -485,7 +579,7 @@ def write_comparison_video(
         fps: Frame rate [1/s].
         width: Width of each panel [px], even.
         height: Frame height [px], even.
-        quality: Shadows and 4x MSAA (slower); off by default.
+        quality: 4x MSAA, the shadow flag, textured floor (about 6x slower); off by default.
         progress: Show a tqdm progress bar.
 
     Returns:
