@@ -120,3 +120,15 @@ def test_erratum5_zero_L_is_handled_without_dividing_by_it() -> None:
     assert not bad.feasible and bad.slack == pytest.approx(0.4)
     assert good.feasible and good.slack == 0.0
     assert not boxed.feasible and np.all(np.isfinite(boxed.u))
+
+
+def test_daqp_does_not_accept_a_row_missed_by_its_default_tolerance() -> None:
+    # From the `paper` run: the h̃ row is missed by 2e-7 at û, the V row (1e-5 the size) holds.
+    # With DAQP's default primal_tol (1e-6) û came back and the step was reported infeasible.
+    L = np.array([[5.95548028e-02, -2.22502313e-01], [1.65337743e-05, -6.17911000e-05]])
+    b = np.array([-9.25992145e-05, -8.82722353e-02])
+    qp = build_qp(np.array([-0.00052676, 0.00027613]), L, b, -np.ones(2), np.ones(2))
+    assert row_slack(qp, qp.u_nominal) > 1e-7
+    sol = DaqpQP(2).solve(qp)
+    assert sol.feasible and sol.slack <= 1e-12
+    np.testing.assert_allclose(sol.u, _reference(qp), atol=1e-10)

@@ -112,6 +112,11 @@ def normalize_rows(qp: QP) -> QP:
     return qp._replace(L=qp.L * scale[:, None], b=qp.b * scale)
 
 
+# DAQP's default primal tolerance (1e-6) accepts rows missed by ~1e-7 m/s; the rows here are
+# scaled to unit norm, so ask for what the filter reports as feasible (FEASIBILITY_TOL) and less.
+_DAQP_SETTINGS = {"primal_tol": 1e-10, "dual_tol": 1e-12}
+
+
 class DaqpQP:
     """Several rows and/or bounds with DAQP, a dual active-set solver: exact (the active set is
     identified, then solved as equations) and fast for the small dense QPs of a filter.
@@ -127,7 +132,8 @@ class DaqpQP:
         self._solve_qp = daqp.solve
 
     def _run(self, H: Array, f: Array, A: Array, lo: Array, hi: Array) -> Array | None:
-        x, _, exitflag, _ = self._solve_qp(H, f, A, hi, lo, np.zeros(lo.size, dtype=np.int32))
+        sense = np.zeros(lo.size, dtype=np.int32)
+        x, _, exitflag, _ = self._solve_qp(H, f, A, hi, lo, sense, **_DAQP_SETTINGS)
         return np.asarray(x, dtype=np.float64) if exitflag > 0 else None
 
     def solve(self, qp: QP) -> Solution:
