@@ -91,10 +91,6 @@ class Sphere:
         """V(p) = ‖p − y_o‖ − δ_o [m] (Sec. 3.1)."""
         return math.dist(p.tolist()[: len(self.center)], self.center) - self.radius
 
-    def headway(self, p: Array, v: Array, tau_d: float) -> float:
-        """h̃ = V + τ_d V̇ (Eq. 8) at position p [m] and velocity v [m/s], V̇ = nᵀv (Eq. 9)."""
-        return _headway(self, p, v, tau_d)
-
     def row(self, s: PointState, tau_d: float) -> BarrierRow:
         """The row (L, a, h̃, V) at the state ``s`` with time headway ``tau_d`` [s]."""
         return barrier_rows(pack_obstacles((self,)), s, tau_d)[0]
@@ -133,23 +129,9 @@ class HalfSpace:
         """V(p) = nᵀp − o [m]."""
         return self.surface(p.tolist())[0]
 
-    def headway(self, p: Array, v: Array, tau_d: float) -> float:
-        """h̃ = V + τ_d nᵀv (Eq. 8) at position p [m] and velocity v [m/s]."""
-        return _headway(self, p, v, tau_d)
-
     def row(self, s: PointState, tau_d: float) -> BarrierRow:
         """The row (L, a, h̃, V); no curvature term for a plane."""
         return barrier_rows(pack_obstacles((self,)), s, tau_d)[0]
-
-
-def _dot(x: Sequence[float], y: Sequence[float]) -> float:
-    return sum(xi * yi for xi, yi in zip(x, y, strict=False))
-
-
-def _headway(obstacle: Sphere | HalfSpace, p: Array, v: Array, tau_d: float) -> float:
-    """h̃ = V + τ_d nᵀv (Eqs. 8-9)."""
-    V, n = obstacle.surface(p.tolist())
-    return V + tau_d * _dot(n, v.tolist())
 
 
 class PackedObstacles(NamedTuple):

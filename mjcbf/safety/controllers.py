@@ -46,6 +46,11 @@ class PDController:
         self.model, self.reference, self.kp, self.kd = model, r, float(kp), float(kd)
         self._actuators = ActuatorMap(model)
         self._M = np.zeros((model.nv, model.nv))
+        self._B_pinv = (
+            np.linalg.pinv(self._actuators.B(mujoco.MjData(model)))
+            if self._actuators.constant
+            else None
+        )
 
     def torque(self, data: mujoco.MjData) -> Array:
         """τ of Eq. 5 [N m]. Shape (nv,). Needs M(q) current (``mj_forward`` or ``mj_step``)."""
@@ -56,7 +61,8 @@ class PDController:
         )
 
     def __call__(self, data: mujoco.MjData) -> Array:
-        """The action (ctrl) whose actuator torque is τ of Eq. 5."""
-        B = self._actuators.B(data)
-        u, *_ = np.linalg.lstsq(B, self.torque(data), rcond=None)
-        return np.asarray(u, dtype=np.float64)
+        """The action (ctrl) whose actuator torque is τ of Eq. 5: u = B⁺ τ."""
+        B_pinv = (
+            self._B_pinv if self._B_pinv is not None else np.linalg.pinv(self._actuators.B(data))
+        )
+        return np.asarray(B_pinv @ self.torque(data), dtype=np.float64)

@@ -40,7 +40,7 @@ Bounds = (
 )
 MultiRowSolver = DaqpQP | OsqpQP | QpsolversQP
 DISCRETIZATIONS = ("continuous", "sampled")
-_RELINEARIZE = 1e-4  # [ctrl units] re-linearize the sampled-data row when u moved further
+_RELINEARIZE = 1e-3  # [ctrl units] re-linearize the sampled-data rows when u moved further
 
 
 class FilterResult(NamedTuple):

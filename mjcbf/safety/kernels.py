@@ -48,6 +48,45 @@ def point_rates(jacs, qvel, sol, v, jdq, JMinvB, JMinvc):
             JMinvB[r, c] = acc
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _surface(p, kind, geom, k, size, n):
+    """V at p and the unit normal n (written in place); returns (V, 1/d), 1/d = 0 for a plane.
+
+    Sphere: V = ‖p − y_o‖ − δ_o, n = (p − y_o)/‖p − y_o‖. Half-space: V = nᵀp − o."""
+    n[:] = 0.0
+    if kind == SPHERE:
+        d2 = 0.0
+        for r in range(k):
+            n[r] = p[r] - geom[r]
+            d2 += n[r] * n[r]
+        d = math.sqrt(d2)
+        if d < _MIN_DISTANCE:
+            n[:] = 0.0
+            n[0] = 1.0
+            return -size, 1.0 / _MIN_DISTANCE
+        for r in range(k):
+            n[r] /= d
+        return d - size, 1.0 / d
+    dist = -size
+    for r in range(k):
+        n[r] = geom[r]
+        dist += n[r] * p[r]
+    return dist, 0.0
+
+
+@njit(cache=True, nogil=True)
+def headways(p, v, kinds, geoms, dims, sizes, tau_d, h, V):
+    """V and h̃ = V + τ_d nᵀv (Eqs. 8-9) of every obstacle at position p [m] and velocity v
+    [m/s], into ``V`` and ``h`` (shape (m,) each)."""
+    n = np.zeros(3)
+    for i in range(kinds.shape[0]):
+        V[i], _ = _surface(p, kinds[i], geoms[i], dims[i], sizes[i], n)
+        Vdot = 0.0
+        for r in range(dims[i]):
+            Vdot += n[r] * v[r]
+        h[i] = V[i] + tau_d * Vdot
+
+
 @njit(cache=True, nogil=True)
 def barrier_rows(p, v, jdq, JMinvB, JMinvc, kinds, geoms, dims, sizes, tau_d, L, a, h, V):
     """Rows ``L u + a + α(h̃) ≥ 0`` of every obstacle at the point p (Eqs. 8-13), in place.
@@ -66,28 +105,7 @@ def barrier_rows(p, v, jdq, JMinvB, JMinvc, kinds, geoms, dims, sizes, tau_d, L,
     n = np.zeros(3)
     for i in range(kinds.shape[0]):
         k = dims[i]
-        n[:] = 0.0
-        inv_d = 0.0  # curvature 1/d of the level set: 0 for a plane
-        if kinds[i] == SPHERE:
-            d2 = 0.0
-            for r in range(k):
-                n[r] = p[r] - geoms[i, r]
-                d2 += n[r] * n[r]
-            d = math.sqrt(d2)
-            if d < _MIN_DISTANCE:
-                n[:] = 0.0
-                n[0] = 1.0
-                d = _MIN_DISTANCE
-            else:
-                for r in range(k):
-                    n[r] /= d
-            V[i] = d - sizes[i]  # V = ‖p − y_o‖ − δ_o
-            inv_d = 1.0 / d
-        else:
-            V[i] = -sizes[i]
-            for r in range(k):
-                n[r] = geoms[i, r]
-                V[i] += n[r] * p[r]  # V = nᵀp − o
+        V[i], inv_d = _surface(p, kinds[i], geoms[i], k, sizes[i], n)
         Vdot = 0.0
         vv = 0.0
         drift = 0.0

@@ -25,14 +25,15 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.safety.barriers import Obstacle
+from mjcbf.safety import kernels
+from mjcbf.safety.barriers import Obstacle, pack_obstacles
 from mjcbf.safety.dynamics import PointDynamics
 
 Array = NDArray[np.float64]
 FD_STEP = 1e-6  # finite-difference step in ctrl, relative to the ctrl range (or 1 if unlimited)
 # ε_lin [m]. The linearization error is at most C Δu² with C = 1.2e-4 m (h̃) and 1.7e-8 m (V)
 # per ctrl² (measured, tests/test_filter.py); the filter re-linearizes whenever its answer moves by
-# more than 1e-4, so what is left is below 1.2e-4 x (1e-4)² ≈ 1e-12 m, well inside ε_lin.
+# more than 1e-3, so what is left is below 1.2e-4 x (1e-3)² ≈ 1.2e-10 m, inside ε_lin.
 LINEARIZATION_MARGIN = 1e-9
 
 
@@ -80,24 +81,27 @@ class OnePeriodPrediction:
         span = np.where(limited, np.diff(model.actuator_ctrlrange, axis=1)[:, 0], 1.0)
         self._eps = FD_STEP * np.where(span > 0.0, span, 1.0)
         self._hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
+        self._packed = pack_obstacles(self.obstacles)
+        self._zero = np.zeros(3)  # velocity placeholder: only V is read after inner steps
+        self._V_end = np.zeros(len(self.obstacles))
 
     def _simulate(self, u: Array) -> tuple[Array, Array]:
         """(h̃ at the period's end (m,), V after each physics step (N·m,)) from the state saved
         by ``linearize``, with ctrl u held."""
-        m, s = self.model, self._scratch
+        m, s, packed, still = self.model, self._scratch, self._packed, self._zero
         mujoco.mj_setState(m, s, self._state, self._spec)
         s.ctrl[:] = u
-        distances: list[float] = []
-        for _ in range(self.n_steps):
+        n_obs = packed.kinds.shape[0]
+        h, V = np.zeros(n_obs), np.zeros(self.n_steps * n_obs)
+        for j in range(self.n_steps):
             mujoco.mj_step(m, s)
             mujoco.mj_kinematics(m, s)
-            p = self.dynamics.position(s)
-            distances.extend(o.distance(p) for o in self.obstacles)
+            out = V[j * n_obs : (j + 1) * n_obs]
+            kernels.headways(self.dynamics.position(s), still, *packed, self.tau_d, h, out)
         mujoco.mj_comPos(m, s)
-        p = self.dynamics.position(s)
         v = self.dynamics.jacobian(s) @ s.qvel
-        h = np.array([o.headway(p, v, self.tau_d) for o in self.obstacles])
-        return h, np.array(distances)
+        kernels.headways(self.dynamics.position(s), v, *packed, self.tau_d, h, self._V_end)
+        return h, V
 
     def linearize(self, data: mujoco.MjData, u_ref: Array) -> Prediction:
         """The prediction at ``u_ref`` and its one-sided finite-difference derivative in u."""

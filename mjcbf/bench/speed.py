@@ -1,0 +1,1368 @@
+"""Time per call of the CBF filter against its MuJoCo floor, other QP solvers and cbfpy.
+
+Everything runs side by side in one process, on the paper's 2-link arm (``mjcbf.envs.build_model``:
+gear 100, ctrlrange [-1, 1], g = 0) at one state where the constraint is active (the tip 0.38 m
+from the obstacle (0, -2) of radius 0.2 m, moving towards it, the nominal ctrl pushing into it).
+Each case is a zero-argument callable timed with ``time.perf_counter_ns`` around every call
+[ns, reported in µs], after a warm-up, in ``--rounds`` interleaved rounds (so that a load change on
+a shared machine hits every case alike), with the garbage collector off while a round is timed (as
+``timeit`` does). Ratios are computed from the medians of this one run.
+
+Problems (all with τ_d = 1.8 s and α(h̃) = 1 s⁻¹ · h̃, continuous discretization unless stated):
+``P1`` one sphere, no ctrl bounds (the exact projection); ``P2`` one sphere and the ctrl box (the
+exact one-row-with-box solution); ``P8`` eight spheres and the ctrl box (two rows active at the
+answer, three violated by the nominal ctrl; OSQP, warm-started).
+
+Peers solve the same QP (rows and bounds from ``CBFFilter.build_qp``): ``qpsolvers.solve_qp``
+rebuilt each call (osqp, daqp, quadprog), a parametrized cvxpy problem built once, and cbfpy (the
+optional ``peers`` extra) on the same arm with the same barrier h̃ = V + τ_d V̇ and its own analytic
+dynamics in JAX. Every peer's answer is checked against ours on several states (``agreement``).
+A peer that cannot be imported is skipped with the reason recorded in ``results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as _dt
+import gc
+import io
+import json
+import math
+import os
+import platform
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from functools import partial
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+SCHEMA = "mjcbf.bench.speed/1"
+AGREEMENT_TOL = 1e-5  # [ctrl units] a peer agrees with us when max |u_peer − u_ours| ≤ this
+TAU_D = 1.8  # time headway τ_d [s]
+ALPHA = 1.0  # γ of α(h̃) = γ h̃ [1/s]
+
+# The benchmark state: tip ≈ (-0.569, -1.900) m, V ≈ 0.378 m, h̃ ≈ 0.112 m, moving towards the
+# obstacle; the nominal ctrl pushes further in, so the filter must correct it.
+Q0 = (-math.pi / 2 - 0.16, -math.pi / 12)  # [rad]
+QD0 = (0.06, 0.03)  # [rad/s]
+U_NOMINAL = (-0.97, 0.9)  # [ctrl units]; the unbounded answer leaves the box: the box binds in P2
+PAPER_SPHERE = ((0.0, -2.0), 0.2)  # centre [m], radius [m]
+EIGHT_SPHERES = (
+    PAPER_SPHERE,
+    ((-0.5, -2.18), 0.11),  # active at the answer
+    ((-0.95, -1.6), 0.12),  # active at the answer
+    ((-0.3, -1.45), 0.1),
+    ((1.2, -1.2), 0.2),
+    ((-1.4, 0.6), 0.25),
+    ((1.0, 1.0), 0.3),
+    ((0.3, 1.6), 0.2),
+)
+OSQP_PEER_SETTINGS = {"eps_abs": 1e-10, "eps_rel": 1e-10, "polishing": True, "max_iter": 20000}
+
+
+# --- measurement -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Settings:
+    """How much to measure.
+
+    Attributes:
+        calls: Timed calls per case when time allows.
+        min_calls: Timed calls per case even when its time budget is spent.
+        seconds_per_case: Time budget of the timed calls of one case, all rounds together [s].
+        rounds: Interleaved rounds (each case runs calls/rounds calls per round).
+        warmup: Untimed calls per case before the first round (and warmup/10 before each round).
+        check_states: States on which each peer's answer is compared with ours.
+        quick: The tiny mode of the test.
+    """
+
+    calls: int = 20000
+    min_calls: int = 200
+    seconds_per_case: float = 1.5
+    rounds: int = 5
+    warmup: int = 200
+    check_states: int = 12
+    quick: bool = False
+
+
+@dataclass
+class Case:
+    """One timed callable and what it stands for.
+
+    Attributes:
+        key: Stable identifier (results.json).
+        label: Human-readable name (table, plot).
+        group: "mujoco", "ours", "peer" or "env".
+        fn: The call timed.
+        problem: "P1", "P2", "P8" or "" for cases that are no QP.
+        info: Anything else worth recording (solver, tolerance, ...).
+        before_round: Untimed set-up run before each round (e.g. an env reset).
+        samples: Call times [ns], filled by :func:`measure`.
+    """
+
+    key: str
+    label: str
+    group: str
+    fn: Callable[[], Any]
+    problem: str = ""
+    info: dict[str, Any] = field(default_factory=dict)
+    before_round: Callable[[], Any] | None = None
+    samples: list[int] = field(default_factory=list)
+
+
+def _time_calls(fn: Callable[[], Any], n: int, deadline_ns: int, at_least: int) -> list[int]:
+    """Time up to ``n`` calls of ``fn`` [ns each]; stop at ``deadline_ns`` after ``at_least``."""
+    out: list[int] = []
+    clock = time.perf_counter_ns
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for i in range(n):
+            t0 = clock()
+            fn()
+            t1 = clock()
+            out.append(t1 - t0)
+            if i >= at_least and t1 > deadline_ns:
+                break
+    finally:
+        if enabled:
+            gc.enable()
+    return out
+
+
+def _noop() -> None:
+    """The empty call whose time is the timing loop's own overhead."""
+
+
+def measure(cases: Sequence[Case], settings: Settings, progress: bool = True) -> None:
+    """Fill every case's ``samples``: warm-up, then ``settings.rounds`` interleaved rounds."""
+    rounds = max(1, settings.rounds)
+    per_round = max(1, math.ceil(settings.calls / rounds))
+    min_per_round = max(1, math.ceil(settings.min_calls / rounds))
+    budget_ns = int(settings.seconds_per_case / rounds * 1e9)
+    for case in cases:
+        if case.before_round is not None:
+            case.before_round()
+        _time_calls(case.fn, settings.warmup, time.perf_counter_ns() + budget_ns, 1)
+    for r in range(rounds):
+        if progress:
+            print(f"  round {r + 1}/{rounds}", file=sys.stderr, flush=True)
+        for case in cases:
+            if case.before_round is not None:
+                case.before_round()
+            _time_calls(case.fn, max(1, settings.warmup // 10), time.perf_counter_ns(), 1)
+            deadline = time.perf_counter_ns() + budget_ns
+            case.samples.extend(_time_calls(case.fn, per_round, deadline, min_per_round))
+
+
+def summarize(samples: Sequence[int]) -> dict[str, float | int]:
+    """Median, p99, mean and min of call times [µs] and the number of calls."""
+    us = np.asarray(samples, dtype=np.float64) / 1e3
+    return {
+        "median_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99)),
+        "mean_us": float(np.mean(us)),
+        "min_us": float(np.min(us)),
+        "calls": len(us),
+    }
+
+
+# --- the problem ------------------------------------------------------------------------------
+
+
+def _spheres(spec: Sequence[tuple[tuple[float, float], float]]) -> list[Any]:
+    from mjcbf.safety.barriers import Sphere
+
+    return [Sphere(center=c, radius=r) for c, r in spec]
+
+
+def state_data(
+    model: mujoco.MjModel, q: Sequence[float] | Array, qd: Sequence[float] | Array
+) -> mujoco.MjData:
+    """A fresh ``MjData`` at (q [rad], q̇ [rad/s]), ``mj_forward``-ed."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = q
+    data.qvel[:] = qd
+    mujoco.mj_forward(model, data)
+    return data
+
+
+@dataclass
+class Problem:
+    """One QP of the benchmark: the filter that builds and solves it, and its obstacles."""
+
+    key: str
+    label: str
+    spheres: tuple[tuple[tuple[float, float], float], ...]
+    bounded: bool
+    cbf: Any  # CBFFilter
+
+
+def make_problems(model: mujoco.MjModel) -> dict[str, Problem]:
+    """P1 (one sphere, unbounded), P2 (one sphere + ctrl box), P8 (eight spheres + ctrl box)."""
+    from mjcbf.safety.filter import CBFFilter
+
+    def cbf(spec: tuple[tuple[tuple[float, float], float], ...], bounded: bool) -> Any:
+        return CBFFilter(
+            model,
+            _spheres(spec),
+            time_headway=TAU_D,
+            alpha=ALPHA,
+            ctrl_bounds="auto" if bounded else None,
+            discretization="continuous",
+        )
+
+    one = (PAPER_SPHERE,)
+    return {
+        "P1": Problem("P1", "1 sphere", one, False, cbf(one, False)),
+        "P2": Problem("P2", "1 sphere + ctrl limits", one, True, cbf(one, True)),
+        "P8": Problem(
+            "P8", "8 spheres + ctrl limits", EIGHT_SPHERES, True, cbf(EIGHT_SPHERES, True)
+        ),
+    }
+
+
+def check_states(model: mujoco.MjModel, n: int) -> list[tuple[Array, Array, Array]]:
+    """The benchmark state and ``n − 1`` perturbations of it: (q [rad], q̇ [rad/s], û)."""
+    rng = np.random.default_rng(20240601)
+    out = [(np.array(Q0), np.array(QD0), np.array(U_NOMINAL))]
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    for _ in range(max(0, n - 1)):
+        q = np.array(Q0) + rng.uniform(-0.05, 0.05, 2)
+        qd = np.array(QD0) + rng.uniform(-0.1, 0.1, 2)
+        u = np.clip(np.array(U_NOMINAL) + rng.uniform(-0.3, 0.3, 2), lo, hi)
+        out.append((q, qd, u))
+    return out
+
+
+# --- peers ------------------------------------------------------------------------------------
+
+
+class PeerUnavailable(Exception):
+    """A peer cannot be set up here; the message is recorded in results.json."""
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+class QpsolversPeer:
+    """``qpsolvers.solve_qp`` with a named solver, the solver rebuilt at every call.
+
+    ``min ½‖u‖² − ûᵀu`` s.t. ``−L u ≤ −b``, ``lo ≤ u ≤ hi``: the same minimizer as ‖u − û‖².
+    OSQP gets sparse P and G (what it wants) and our OSQP tolerances; others get dense arrays.
+    """
+
+    def __init__(self, solver: str, nu: int) -> None:
+        import qpsolvers
+        from scipy import sparse
+
+        if solver not in qpsolvers.available_solvers:
+            raise PeerUnavailable(f"qpsolvers has no {solver!r} here")
+        self.solver = solver
+        self._solve_qp = qpsolvers.solve_qp
+        self._sparse = solver == "osqp"
+        self._csc = sparse.csc_matrix
+        self._P: Any = sparse.eye(nu, format="csc") if self._sparse else np.eye(nu)
+        # raise_error=False: what OSQP does today, said explicitly (no deprecation warning per call)
+        osqp_kwargs = {**OSQP_PEER_SETTINGS, "raise_error": False}
+        self._kwargs: dict[str, Any] = osqp_kwargs if self._sparse else {}
+
+    def solve(self, qp: Any) -> Array:
+        G = self._csc(-qp.L) if self._sparse else -qp.L
+        x = self._solve_qp(
+            self._P,
+            -qp.u_nominal,
+            G,
+            -qp.b,
+            lb=qp.lo,
+            ub=qp.hi,
+            solver=self.solver,
+            **self._kwargs,
+        )
+        if x is None:
+            raise RuntimeError(f"qpsolvers/{self.solver} found no solution")
+        return np.asarray(x, dtype=np.float64)
+
+
+class CvxpyPeer:
+    """A cvxpy problem with Parameters for û, L, b (and the bounds), built once, solved each call.
+
+    ``min ‖u − û‖²`` s.t. ``L u ≥ b`` (and ``lo ≤ u ≤ hi``); DPP, so cvxpy caches its
+    canonicalization and each solve only substitutes the parameter values.
+    """
+
+    def __init__(self, solver: str, nu: int, m: int, bounded: bool) -> None:
+        try:
+            import cvxpy as cp
+        except ImportError as err:
+            raise PeerUnavailable(
+                f"cvxpy is not installed ({err}); pip install mjcbf[peers]"
+            ) from err
+        if solver not in cp.installed_solvers():
+            raise PeerUnavailable(f"cvxpy has no solver {solver!r} here")
+        self.solver = solver
+        self._u = cp.Variable(nu)
+        self._uh = cp.Parameter(nu)
+        self._L = cp.Parameter((m, nu))
+        self._b = cp.Parameter(m)
+        constraints = [self._L @ self._u >= self._b]
+        self._lo = cp.Parameter(nu)
+        self._hi = cp.Parameter(nu)
+        if bounded:
+            constraints += [self._u >= self._lo, self._u <= self._hi]
+        self._problem = cp.Problem(cp.Minimize(cp.sum_squares(self._u - self._uh)), constraints)
+        if not self._problem.is_dpp():
+            raise PeerUnavailable("the cvxpy problem is not DPP")
+        self._kwargs: dict[str, Any] = {"warm_start": True}
+        if solver == "OSQP":
+            self._kwargs |= OSQP_PEER_SETTINGS
+        self.bounded = bounded
+
+    def solve(self, qp: Any) -> Array:
+        self._uh.value = qp.u_nominal
+        self._L.value = qp.L
+        self._b.value = qp.b
+        if self.bounded:
+            self._lo.value = qp.lo
+            self._hi.value = qp.hi
+        self._problem.solve(solver=self.solver, **self._kwargs)
+        if self._u.value is None:
+            raise RuntimeError(f"cvxpy/{self.solver}: {self._problem.status}")
+        return np.asarray(self._u.value, dtype=np.float64)
+
+
+def _import_jax() -> Any:
+    """Import JAX for the CPU, single-threaded, in float64 (cbfpy's recommended CPU set-up)."""
+    if "jax" not in sys.modules:
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "--xla_cpu_multi_thread_eigen" not in flags:
+            os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
+        os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # elastiqp needs float64; qpax is compared in it too
+    return jax
+
+
+def cbfpy_config_class() -> Any:
+    """A ``cbfpy.CBFConfig`` for the paper's point-mass arm, z = (q, q̇), u = ctrl.
+
+    ``ż = f(z) + g(z) u`` with ``f = (q̇, M⁻¹(−C(q, q̇) q̇ − g(q)))`` and ``g = (0, M⁻¹ B)``,
+    B = gear·I (Sec. 4.1 in closed form, in JAX). One relative-degree-1 barrier per sphere,
+    ``h̃ = V + τ_d V̇`` with ``V = ‖p − y_o‖ − δ`` and ``V̇ = nᵀ J q̇`` (Eqs. 8-9), α(h̃) = γ h̃.
+    """
+    jax = _import_jax()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # cbfpy warns about OPENBLAS_NUM_THREADS at import
+        from cbfpy import CBFConfig
+    jnp = jax.numpy
+
+    from mjcbf.envs.model import ArmParameters
+
+    arm = ArmParameters()
+
+    class TwoLinkArmCBFConfig(CBFConfig):
+        def __init__(
+            self,
+            spheres: Sequence[tuple[tuple[float, float], float]],
+            bounds: tuple[Array, Array] | None,
+            backend: str,
+            solver_tol: float,
+        ) -> None:
+            self.centers = jnp.asarray([c for c, _ in spheres], dtype=jnp.float64)
+            self.radii = jnp.asarray([r for _, r in spheres], dtype=jnp.float64)
+            lo, hi = bounds if bounds is not None else (None, None)
+            super().__init__(n=4, m=2, u_min=lo, u_max=hi, backend=backend, solver_tol=solver_tol)
+
+        def _mass(self, q: Any) -> Any:
+            c2 = jnp.cos(q[1])
+            m11 = (arm.m1 + arm.m2) * arm.l1**2 + arm.m2 * arm.l2**2
+            m11 = m11 + 2.0 * arm.m2 * arm.l1 * arm.l2 * c2
+            m12 = arm.m2 * arm.l2**2 + arm.m2 * arm.l1 * arm.l2 * c2
+            return jnp.array([[m11, m12], [m12, arm.m2 * arm.l2**2]])
+
+        def f(self, z: Any) -> Any:
+            q, qd = z[:2], z[2:]
+            h = arm.m2 * arm.l1 * arm.l2 * jnp.sin(q[1])
+            coriolis = jnp.array([-h * (2.0 * qd[0] * qd[1] + qd[1] ** 2), h * qd[0] ** 2])
+            c1, c12 = jnp.cos(q[0]), jnp.cos(q[0] + q[1])
+            grav = arm.gravity * jnp.array(
+                [(arm.m1 + arm.m2) * arm.l1 * c1 + arm.m2 * arm.l2 * c12, arm.m2 * arm.l2 * c12]
+            )
+            return jnp.concatenate([qd, jnp.linalg.solve(self._mass(q), -(coriolis + grav))])
+
+        def g(self, z: Any) -> Any:
+            B = arm.gear * jnp.eye(2)
+            return jnp.vstack([jnp.zeros((2, 2)), jnp.linalg.solve(self._mass(z[:2]), B)])
+
+        def h_1(self, z: Any) -> Any:
+            q, qd = z[:2], z[2:]
+            s1, c1 = jnp.sin(q[0]), jnp.cos(q[0])
+            s12, c12 = jnp.sin(q[0] + q[1]), jnp.cos(q[0] + q[1])
+            p = jnp.array([arm.l1 * c1 + arm.l2 * c12, arm.l1 * s1 + arm.l2 * s12])
+            J = jnp.array(
+                [
+                    [-arm.l1 * s1 - arm.l2 * s12, -arm.l2 * s12],
+                    [arm.l1 * c1 + arm.l2 * c12, arm.l2 * c12],
+                ]
+            )
+            e = p[None, :] - self.centers
+            d = jnp.linalg.norm(e, axis=1)
+            return d - self.radii + TAU_D * (e @ (J @ qd)) / d
+
+        def alpha(self, h: Any) -> Any:
+            return ALPHA * h
+
+    return TwoLinkArmCBFConfig
+
+
+class CbfpyPeer:
+    """cbfpy's ``CBF.safety_filter(z, û)`` (jitted), its answer brought back as a NumPy array."""
+
+    def __init__(self, problem: Problem, backend: str, solver_tol: float) -> None:
+        try:
+            config_class = cbfpy_config_class()
+            from cbfpy import CBF
+        except ImportError as err:
+            raise PeerUnavailable(
+                f"cbfpy/jax are not installed ({err}); pip install mjcbf[peers]"
+            ) from err
+        if backend == "elastiqp":
+            try:
+                import elastiqp.jax  # noqa: F401
+            except ImportError as err:
+                raise PeerUnavailable(
+                    f"elastiqp[jax] is not installed ({err}); pip install mjcbf[peers]"
+                ) from err
+        self.backend, self.solver_tol = backend, solver_tol
+        bounds = problem.cbf.bounds if problem.bounded else None
+        t0 = time.perf_counter()
+        # cbfpy prints notes on tolerances and warns on JAX settings: keep the benchmark's output
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            self._cbf = CBF.from_config(config_class(problem.spheres, bounds, backend, solver_tol))
+            z = np.concatenate([Q0, QD0])
+            np.asarray(self._cbf.safety_filter(z, np.array(U_NOMINAL)))  # JIT compile
+        self.compile_s = time.perf_counter() - t0
+
+    def qp_data(self, z: Array, u: Array) -> tuple[Array, Array]:
+        """cbfpy's G and h (``G u ≤ h``) at (z, û): −L and −b for the CBF rows."""
+        _, _, _, _, G, h = self._cbf.qp_data(z, u)
+        return np.asarray(G), np.asarray(h)
+
+    def filter(self, z: Array, u: Array) -> Array:
+        return np.asarray(self._cbf.safety_filter(z, u), dtype=np.float64)
+
+
+# --- the cases --------------------------------------------------------------------------------
+
+
+def mujoco_cases(model: mujoco.MjModel) -> list[Case]:
+    """The floor (exactly the MuJoCo calls the filter makes) and, for orientation, its parts,
+    ``mj_fullM``, ``mj_forward`` and one RK4 ``mj_step``."""
+    from mjcbf.safety.dynamics import PointDynamics
+
+    data = state_data(model, Q0, QD0)
+    dyn = PointDynamics(model, "end_effector")
+    nv, nu, sid, body = model.nv, model.nu, dyn.id, dyn.body
+    jacp, jacdot = np.zeros((3, nv)), np.zeros((3, nv))
+    rhs, sol, full = np.ones((nu + 1, nv)), np.zeros((nu + 1, nv)), np.zeros((nv, nv))
+    point = data.site_xpos[sid]
+
+    def floor() -> None:
+        mujoco.mj_jacSite(model, data, jacp, None, sid)
+        mujoco.mj_jacDot(model, data, jacdot, None, point, body)
+        mujoco.mj_solveM(model, data, sol, rhs)
+
+    step_data = state_data(model, Q0, QD0)
+
+    def reset_step() -> None:
+        step_data.qpos[:], step_data.qvel[:], step_data.time = Q0, QD0, 0.0
+        mujoco.mj_forward(model, step_data)
+
+    fwd_data = state_data(model, Q0, QD0)
+    what = "mj_jacSite + mj_jacDot + mj_solveM (nu + 1 right-hand sides)"
+    return [
+        Case("floor", "MuJoCo floor: " + what, "mujoco", floor, info={"calls": what}),
+        Case(
+            "mj_jacSite",
+            "  part: mj_jacSite",
+            "mujoco",
+            lambda: mujoco.mj_jacSite(model, data, jacp, None, sid),
+        ),
+        Case(
+            "mj_jacDot",
+            "  part: mj_jacDot",
+            "mujoco",
+            lambda: mujoco.mj_jacDot(model, data, jacdot, None, point, body),
+        ),
+        Case(
+            "mj_solveM",
+            "  part: mj_solveM",
+            "mujoco",
+            lambda: mujoco.mj_solveM(model, data, sol, rhs),
+        ),
+        Case("mj_fullM", "  alt.: mj_fullM", "mujoco", lambda: mujoco.mj_fullM(model, data, full)),
+        Case(
+            "mj_forward", "mj_forward (info)", "mujoco", lambda: mujoco.mj_forward(model, fwd_data)
+        ),
+        Case(
+            "mj_step_rk4",
+            "mj_step, RK4 (info)",
+            "mujoco",
+            lambda: mujoco.mj_step(model, step_data),
+            before_round=reset_step,
+        ),
+    ]
+
+
+def our_cases(model: mujoco.MjModel, problems: dict[str, Problem]) -> list[Case]:
+    """Our filter on P1, P2, P8 (continuous), P2 and P8 sampled, and ``build_qp`` alone."""
+    from mjcbf.safety.filter import CBFFilter
+
+    u = np.array(U_NOMINAL)
+    cases: list[Case] = []
+    for key, problem in problems.items():
+        data = state_data(model, Q0, QD0)
+        result = problem.cbf.filter(data, u)
+        if not (result.active and result.feasible):
+            raise RuntimeError(f"{key}: the benchmark state must be active and feasible: {result}")
+        solver = result.solver
+        cases.append(
+            Case(
+                f"filter_{key}",
+                f"ours: filter, {problem.label} ({solver})",
+                "ours",
+                partial(problem.cbf.filter, data, u),
+                problem=key,
+                info={"solver": solver, "discretization": "continuous"},
+            )
+        )
+    for key in ("P2", "P8"):
+        problem = problems[key]
+        sampled = CBFFilter(
+            model,
+            _spheres(problem.spheres),
+            time_headway=TAU_D,
+            alpha=ALPHA,
+            ctrl_bounds="auto",
+            discretization="sampled",
+        )
+        data = state_data(model, Q0, QD0)
+        result = sampled.filter(data, u)
+        cases.append(
+            Case(
+                f"filter_{key}_sampled",
+                f"ours: filter, {problem.label}, sampled ({result.solver}) (info)",
+                "ours",
+                partial(sampled.filter, data, u),
+                problem=key,
+                info={"solver": result.solver, "discretization": "sampled"},
+            )
+        )
+    for key in ("P1", "P8"):
+        problem = problems[key]
+        data = state_data(model, Q0, QD0)
+        cases.append(
+            Case(
+                f"build_qp_{key}",
+                f"ours: build_qp only, {problem.label} (info)",
+                "ours",
+                partial(problem.cbf.build_qp, data, u),
+                problem=key,
+            )
+        )
+    return cases
+
+
+@dataclass
+class PeerSpec:
+    """A peer of one problem: how to build it, and how to call it for the timing."""
+
+    key: str
+    label: str
+    problem: str
+    build: Callable[[], Any]
+    kind: str  # "qp": solves a QP from build_qp; "cbfpy": filters a state itself
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def peer_specs(problems: dict[str, Problem], quick: bool) -> list[PeerSpec]:
+    """Every peer of every problem (cbfpy: its default and its ElastiQP backend, at its default
+    tolerance 1e-3 and at 1e-6, on P1; default and ElastiQP at 1e-6 on P8)."""
+    nu = 2
+    specs: list[PeerSpec] = []
+    for key, problem in problems.items():
+        m = len(problem.spheres)
+        for solver in ("osqp", "daqp", "quadprog"):
+            specs.append(
+                PeerSpec(
+                    f"qpsolvers_{solver}_{key}",
+                    f"qpsolvers.solve_qp({solver}), rebuilt, {problem.label}",
+                    key,
+                    partial(QpsolversPeer, solver, nu),
+                    "qp",
+                    {"solver": solver, "settings": OSQP_PEER_SETTINGS if solver == "osqp" else {}},
+                )
+            )
+        for solver in ("CLARABEL", "OSQP"):
+            specs.append(
+                PeerSpec(
+                    f"cvxpy_{solver.lower()}_{key}",
+                    f"cvxpy, parametrized ({solver}), {problem.label}",
+                    key,
+                    partial(CvxpyPeer, solver, nu, m, problem.bounded),
+                    "qp",
+                    {"solver": solver},
+                )
+            )
+    cbfpy_runs = [
+        ("P1", "qpax", 1e-3),
+        ("P1", "qpax", 1e-6),
+        ("P1", "elastiqp", 1e-3),
+        ("P1", "elastiqp", 1e-6),
+        ("P8", "qpax", 1e-3),
+        ("P8", "elastiqp", 1e-6),
+    ]
+    if quick:  # JAX's start-up and each compilation take seconds: one configuration only
+        cbfpy_runs = [("P1", "elastiqp", 1e-6)]
+    for key, backend, tol in cbfpy_runs:
+        default = " (its default)" if backend == "qpax" and tol == 1e-3 else ""
+        specs.append(
+            PeerSpec(
+                f"cbfpy_{backend}_tol{tol:.0e}_{key}",
+                f"cbfpy {backend}, tol {tol:.0e}{default}, {problems[key].label}",
+                key,
+                partial(CbfpyPeer, problems[key], backend, tol),
+                "cbfpy",
+                {"backend": backend, "solver_tol": tol},
+            )
+        )
+    return specs
+
+
+def _solve_with_peer(peer: Any, cbf: Any, data: mujoco.MjData, u: Array) -> Array:
+    """Our rows (``build_qp``) solved by the peer: the filter with its solver swapped."""
+    return np.asarray(peer.solve(cbf.build_qp(data, u)[0]))
+
+
+def build_peers(
+    model: mujoco.MjModel, problems: dict[str, Problem], settings: Settings
+) -> tuple[list[Case], list[dict[str, Any]], list[dict[str, Any]]]:
+    """Set up every peer, check its answers against ours, and make its timed case.
+
+    Returns the cases, the agreement records and the skipped peers (with the reason).
+    """
+    u0 = np.array(U_NOMINAL)
+    states = check_states(model, settings.check_states)
+    cases: list[Case] = []
+    agreement: list[dict[str, Any]] = []
+    skipped: list[dict[str, Any]] = []
+    unavailable: dict[str, str] = {}  # a family that failed once is not retried
+    for spec in peer_specs(problems, settings.quick):
+        family = spec.key.rsplit("_", 1)[0]  # the peer without its problem (P1, P2, P8)
+        if family in unavailable:
+            skipped.append({"key": spec.key, "label": spec.label, "reason": unavailable[family]})
+            continue
+        try:
+            peer = spec.build()
+        except PeerUnavailable as err:
+            unavailable[family] = str(err)
+            skipped.append({"key": spec.key, "label": spec.label, "reason": str(err)})
+            continue
+        except Exception as err:  # a peer that breaks is reported, not fatal
+            reason = f"{type(err).__name__}: {err}"
+            skipped.append({"key": spec.key, "label": spec.label, "reason": reason})
+            continue
+        problem = problems[spec.problem]
+        cbf = problem.cbf
+        diffs, n_active = [], 0
+        try:
+            for q, qd, u in states:
+                data = state_data(model, q, qd)
+                ours = cbf.filter(data, u)
+                if not ours.feasible:
+                    continue
+                n_active += int(ours.active)
+                if spec.kind == "cbfpy":
+                    theirs = peer.filter(np.concatenate([q, qd]), u)
+                else:
+                    theirs = peer.solve(cbf.build_qp(data, u)[0])
+                diffs.append(float(np.max(np.abs(theirs - ours.u))))
+        except Exception as err:
+            reason = f"failed on a check state: {type(err).__name__}: {err}"
+            skipped.append({"key": spec.key, "label": spec.label, "reason": reason})
+            continue
+        record: dict[str, Any] = {
+            "key": spec.key,
+            "label": spec.label,
+            "problem": spec.problem,
+            "states": len(diffs),
+            "active_states": n_active,
+            "max_abs_diff": max(diffs),
+            "tolerance": AGREEMENT_TOL,
+            "agrees": max(diffs) <= AGREEMENT_TOL,
+        }
+        info = dict(spec.info)
+        if spec.kind == "cbfpy":
+            z0 = np.concatenate([Q0, QD0])
+            data0 = state_data(model, Q0, QD0)
+            qp0, _ = cbf.build_qp(data0, u0)
+            G, h = peer.qp_data(z0, u0)
+            m = qp0.b.size
+            record["max_abs_diff_L"] = float(np.max(np.abs(-G[:m] - qp0.L)))
+            record["max_abs_diff_b"] = float(np.max(np.abs(-h[:m] - qp0.b)))
+            info["compile_s"] = peer.compile_s
+            fn: Callable[[], Any] = partial(peer.filter, z0, u0)
+            info["timed"] = "CBF.safety_filter(z, û) (jitted) + np.asarray of the answer"
+        else:
+            data = state_data(model, Q0, QD0)
+            fn = partial(_solve_with_peer, peer, cbf, data, u0)
+            info["timed"] = "CBFFilter.build_qp (our MuJoCo rows) + the peer's solve"
+        agreement.append(record)
+        cases.append(Case(spec.key, spec.label, "peer", fn, problem=spec.problem, info=info))
+    return cases, agreement, skipped
+
+
+class EnvStepCase:
+    """``env.step`` of ``mjcbf/TwoLinkArm-v0`` (as ``gym.make`` returns it), raw or wrapped.
+
+    The nominal action is the README's stiff PD towards r = [−π/2, 0] (the tip at the obstacle's
+    centre), computed outside the timed call; each round starts from the paper scenario, so the
+    filter is inactive on the approach and active while it holds the tip on the boundary.
+    """
+
+    def __init__(self, wrapper: str | None) -> None:
+        import gymnasium as gym
+
+        import mjcbf
+        from mjcbf.safety.controllers import PDController
+
+        env = gym.make(mjcbf.ENV_ID)
+        if wrapper is not None:
+            env = mjcbf.SafeActionWrapper(
+                env,
+                obstacles=_spheres((PAPER_SPHERE,)),
+                time_headway=TAU_D,
+                alpha=ALPHA,
+                discretization=wrapper,
+            )
+        self.env, self.wrapped = env, wrapper is not None
+        base: Any = env.unwrapped
+        self._data = base.data
+        self._pd = PDController(base.model, reference=(-math.pi / 2, 0.0), kp=4.0, kd=2.0)
+        self._action = np.zeros(base.model.nu)
+        self.steps = 0
+        self.active = 0
+        self.cost = 0.0
+        self.reset()
+
+    def reset(self) -> None:
+        self.env.reset(seed=0, options={"scenario": "paper"})
+        self._action = np.clip(self._pd(self._data), -1.0, 1.0)
+
+    def step(self) -> None:
+        _, _, terminated, truncated, info = self.env.step(self._action)
+        self.steps += 1
+        self.cost += float(info["cost"])
+        if self.wrapped:
+            self.active += int(info["cbf"]["active"])
+        if terminated or truncated:
+            self.reset()
+            return
+        self._action = np.clip(self._pd(self._data), -1.0, 1.0)
+
+
+def env_cases() -> tuple[list[Case], list[EnvStepCase]]:
+    """Raw, wrapped (sampled, the wrapper's default) and wrapped (continuous) ``env.step``."""
+    cases, envs = [], []
+    for key, label, wrapper in (
+        ("env_step_raw", "env.step, TwoLinkArm-v0 raw", None),
+        ("env_step_wrapped", "env.step, SafeActionWrapper (sampled, default)", "sampled"),
+        ("env_step_wrapped_continuous", "env.step, SafeActionWrapper (continuous)", "continuous"),
+    ):
+        env = EnvStepCase(wrapper)
+        info = {"wrapper": wrapper, "nominal": "PD kp=4, kd=2 to r=[-pi/2, 0], untimed"}
+        cases.append(Case(key, label, "env", env.step, info=info, before_round=env.reset))
+        envs.append(env)
+    return cases, envs
+
+
+# --- ratios and targets -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Target:
+    """``median(numerator) / median(denominator)`` compared with ``threshold`` by ``op``.
+
+    With ``alternatives``, the numerator is the fastest (least median) measured of
+    ``(numerator, *alternatives)``: "cbfpy's fastest backend" is found, not assumed.
+    """
+
+    key: str
+    label: str
+    numerator: str
+    denominator: str
+    op: str  # "<=" or ">="
+    threshold: float
+    official: bool = True  # one of the issue's targets; else the same threshold, for information
+    alternatives: tuple[str, ...] = ()
+
+
+TARGETS = (
+    Target(
+        "one_sphere_vs_floor",
+        "one-sphere filter <= 2x the MuJoCo floor",
+        "filter_P1",
+        "floor",
+        "<=",
+        2.0,
+    ),
+    Target(
+        "one_sphere_box_vs_floor",
+        "one sphere + ctrl limits <= 2x the floor",
+        "filter_P2",
+        "floor",
+        "<=",
+        2.0,
+        official=False,
+    ),
+    Target(
+        "eight_spheres_vs_floor",
+        "8 spheres + limits <= 5x the floor",
+        "filter_P8",
+        "floor",
+        "<=",
+        5.0,
+    ),
+    Target(
+        "wrapped_vs_raw_step",
+        "wrapped step (sampled, default) <= 1.5x the raw step",
+        "env_step_wrapped",
+        "env_step_raw",
+        "<=",
+        1.5,
+    ),
+    Target(
+        "wrapped_continuous_vs_raw_step",
+        "wrapped step (continuous) <= 1.5x the raw step",
+        "env_step_wrapped_continuous",
+        "env_step_raw",
+        "<=",
+        1.5,
+        official=False,
+    ),
+    Target(
+        "vs_cbfpy_fastest",
+        ">= 3x faster than cbfpy's fastest backend, at its default tol 1e-3",
+        "cbfpy_elastiqp_tol1e-03_P1",
+        "filter_P1",
+        ">=",
+        3.0,
+        alternatives=("cbfpy_qpax_tol1e-03_P1",),
+    ),
+    Target(
+        "vs_cbfpy_fastest_1e-6",
+        ">= 3x faster than cbfpy's fastest backend, at tol 1e-6",
+        "cbfpy_elastiqp_tol1e-06_P1",
+        "filter_P1",
+        ">=",
+        3.0,
+        alternatives=("cbfpy_qpax_tol1e-06_P1",),
+    ),
+    Target(
+        "vs_cbfpy_default",
+        ">= 10x faster than cbfpy's default (qpax, tol 1e-3)",
+        "cbfpy_qpax_tol1e-03_P1",
+        "filter_P1",
+        ">=",
+        10.0,
+    ),
+    Target(
+        "vs_cbfpy_default_1e-6",
+        ">= 10x faster than cbfpy qpax at tol 1e-6",
+        "cbfpy_qpax_tol1e-06_P1",
+        "filter_P1",
+        ">=",
+        10.0,
+        official=False,
+    ),
+    Target(
+        "vs_qpsolvers_osqp",
+        ">= 50x faster than qpsolvers+osqp rebuilt each call (1 sphere)",
+        "qpsolvers_osqp_P1",
+        "filter_P1",
+        ">=",
+        50.0,
+    ),
+    Target(
+        "vs_qpsolvers_osqp_P8",
+        ">= 50x faster than qpsolvers+osqp rebuilt each call (8 spheres + limits)",
+        "qpsolvers_osqp_P8",
+        "filter_P8",
+        ">=",
+        50.0,
+        official=False,
+    ),
+)
+
+
+def compute_ratios(medians: dict[str, float], cases: Sequence[Case]) -> list[dict[str, Any]]:
+    """Every MuJoCo/ours case over the floor; every peer over our filter on the same problem
+    (how many times faster we are); wrapped steps over the raw step."""
+    out: list[dict[str, Any]] = []
+
+    def add(kind: str, num: str, den: str) -> None:
+        if num in medians and den in medians and medians[den] > 0.0:
+            value = medians[num] / medians[den]
+            out.append({"kind": kind, "numerator": num, "denominator": den, "value": value})
+
+    for case in cases:
+        if case.group in ("mujoco", "ours") and case.key != "floor":
+            add("vs_floor", case.key, "floor")
+        elif case.group == "peer":
+            add("peer_over_ours", case.key, f"filter_{case.problem}")
+        elif case.group == "env" and case.key != "env_step_raw":
+            add("vs_raw_step", case.key, "env_step_raw")
+    return out
+
+
+def evaluate_targets(
+    medians: dict[str, float], skipped: Sequence[dict[str, Any]], quick: bool = False
+) -> list[dict[str, Any]]:
+    """Each target's ratio and whether it is met (None with the reason when a side is missing)."""
+    reasons = {s["key"]: s["reason"] for s in skipped}
+    out: list[dict[str, Any]] = []
+    for t in TARGETS:
+        record: dict[str, Any] = {
+            "key": t.key,
+            "label": t.label,
+            "numerator": t.numerator,
+            "denominator": t.denominator,
+            "op": t.op,
+            "threshold": t.threshold,
+            "official": t.official,
+        }
+        measured = [k for k in (t.numerator, *t.alternatives) if k in medians]
+        if t.alternatives:
+            record["candidates"] = [t.numerator, *t.alternatives]
+        if measured and t.denominator in medians:
+            numerator = min(measured, key=lambda k: medians[k])
+            record["numerator"] = numerator
+            value = medians[numerator] / medians[t.denominator]
+            record["value"] = value
+            record["met"] = value <= t.threshold if t.op == "<=" else value >= t.threshold
+        else:
+            missing = t.numerator if t.numerator not in medians else t.denominator
+            record["value"] = None
+            record["met"] = None
+            why = " (--quick runs one cbfpy configuration)" if quick else ""
+            record["reason"] = reasons.get(missing, f"{missing} was not measured in this run{why}")
+        out.append(record)
+    return out
+
+
+# --- machine and output -----------------------------------------------------------------------
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model, cores, OS, Python and package versions, date (UTC) and load at the start."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except AttributeError:
+        usable = os.cpu_count() or 0
+    packages = (
+        "mujoco",
+        "numpy",
+        "scipy",
+        "gymnasium",
+        "osqp",
+        "qpsolvers",
+        "daqp",
+        "quadprog",
+        "cvxpy",
+        "clarabel",
+        "cbfpy",
+        "jax",
+        "jaxlib",
+        "elastiqp",
+        "qpax",
+    )
+    try:
+        load = list(os.getloadavg())
+    except OSError:
+        load = []
+    return {
+        "cpu_model": cpu,
+        "cpu_count": os.cpu_count(),
+        "usable_cores": usable,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "versions": {name: _version(name) for name in packages},
+        "date_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "loadavg_at_start": load,
+    }
+
+
+def _fmt(x: float | None) -> str:
+    if x is None:
+        return "–"
+    return f"{x:.3g}" if x < 100 else f"{x:.0f}"
+
+
+def _ratio_of(ratios: Sequence[dict[str, Any]], key: str) -> dict[str, Any] | None:
+    return next((r for r in ratios if r["numerator"] == key), None)
+
+
+def _ratio_text(r: dict[str, Any] | None) -> str:
+    if r is None:
+        return ""
+    if r["kind"] == "peer_over_ours":
+        return f"peer / ours = {r['value']:.3g}"
+    if r["kind"] == "vs_raw_step":
+        return f"{r['value']:.3g}x the raw step"
+    return f"{r['value']:.3g}x the floor"
+
+
+def _target_label(t: dict[str, Any]) -> str:
+    """The target's label, "(info)" when it is not one of the issue's, and the chosen peer."""
+    label = t["label"] + ("" if t["official"] else " (info)")
+    if t.get("candidates") and t["value"] is not None:
+        label += f" [fastest: {t['numerator']}]"
+    return label
+
+
+def render_markdown(results: dict[str, Any]) -> str:
+    """results.md: the machine, the table of medians and ratios, the targets, agreement, skips."""
+    m = results["machine"]
+    s = results["settings"]
+    v = m["versions"]
+    load = ", ".join(f"{x:.2f}" for x in m["loadavg_at_start"]) or "unknown"
+    load_end = ", ".join(f"{x:.2f}" for x in m.get("loadavg_at_end", [])) or "unknown"
+    lines = [
+        "# Speed benchmark (`mjcbf bench speed`)",
+        "",
+        f"Run {m['date_utc']} on {m['cpu_model']}, {m['usable_cores']} usable cores "
+        f"(cpu_count {m['cpu_count']}; load average {load} at the start, {load_end} at the end); "
+        f"Python {m['python']}, mujoco {v['mujoco']}, numpy {v['numpy']}, osqp {v['osqp']}, "
+        f"qpsolvers {v['qpsolvers']}, cvxpy {v['cvxpy']}, cbfpy {v['cbfpy']}, jax {v['jax']}, "
+        f"elastiqp {v['elastiqp']}; {m['platform']}.",
+        "",
+        f"Per case: up to {s['calls']} timed calls (at least {s['min_calls']}) within "
+        f"{s['seconds_per_case']} s, in {s['rounds']} interleaved rounds after {s['warmup']} "
+        f"warm-up calls; `time.perf_counter_ns` around each call, GC off while timing"
+        + (" (**quick mode**)" if s["quick"] else "")
+        + f"; an empty call measures {s['timer_overhead_median_us']:.3g} µs (not subtracted). "
+        "Ratios are medians of this run over medians of this run.",
+        "",
+        "Problem: " + results["problem"]["description"],
+        "",
+        "| case | median [µs] | p99 [µs] | calls | ratio |",
+        "|---|---:|---:|---:|---|",
+    ]
+    for c in results["cases"]:
+        ratio = _ratio_text(_ratio_of(results["ratios"], c["key"]))
+        cells = [
+            c["label"].strip(),
+            _fmt(c["median_us"]),
+            _fmt(c["p99_us"]),
+            str(c["calls"]),
+            ratio,
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## Targets (benchmark goals, not tests)",
+        "",
+        "Ratio: median of ours over the reference for `<=` targets; median of the peer over ours "
+        "(how many times faster we are) for `>=` targets.",
+        "",
+        "| target | ratio | met |",
+        "|---|---:|---|",
+    ]
+    for t in results["targets"]:
+        met = "–" if t["met"] is None else ("**met**" if t["met"] else "**not met**")
+        label = _target_label(t)
+        value = "–" if t["value"] is None else f"{t['value']:.3g}"
+        extra = f" ({t['reason']})" if t.get("reason") else ""
+        lines.append(f"| {label} | {value} | {met}{extra} |")
+    lines += [
+        "",
+        "## Agreement with our answer",
+        "",
+        f"max |u_peer − u_ours| over the check states [ctrl units]; tolerance {AGREEMENT_TOL:g}.",
+        "",
+        "| peer | states (active) | max abs diff | agrees |",
+        "|---|---:|---:|---|",
+    ]
+    for a in results["agreement"]:
+        lines.append(
+            f"| {a['label']} | {a['states']} ({a['active_states']}) | {a['max_abs_diff']:.2e} | "
+            f"{'yes' if a['agrees'] else '**no**'} |"
+        )
+    if results["skipped"]:
+        lines += ["", "## Skipped", ""]
+        lines += [f"- {x['label']}: {x['reason']}" for x in results["skipped"]]
+    if results.get("notes"):
+        lines += ["", "## Notes", ""]
+        lines += [f"- {n}" for n in results["notes"]]
+    return "\n".join(lines) + "\n"
+
+
+def plot(results: dict[str, Any], path: Path) -> None:
+    """Horizontal bars of the median time of every case [µs], p99 as a tick, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = results["cases"]
+    colors = {"mujoco": "#7f7f7f", "ours": "#1f77b4", "peer": "#d62728", "env": "#2ca02c"}
+    fig, ax = plt.subplots(figsize=(10, 0.32 * len(cases) + 1.5))
+    y = np.arange(len(cases))[::-1]
+    med = [c["median_us"] for c in cases]
+    ax.barh(y, med, color=[colors[c["group"]] for c in cases])
+    ax.plot([c["p99_us"] for c in cases], y, "k|", markersize=8, label="p99")
+    ax.set_yticks(y, [c["label"].strip() for c in cases], fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("time per call [µs] (bar: median, tick: p99)")
+    floor = next((c["median_us"] for c in cases if c["key"] == "floor"), None)
+    if floor:
+        ax.axvline(floor, color="k", lw=0.8, ls="--", label="MuJoCo floor")
+    m = results["machine"]
+    ax.set_title(f"mjcbf bench speed: {m['cpu_model']}, {m['date_utc']}", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.grid(axis="x", which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def print_summary(results: dict[str, Any]) -> None:
+    """The table of medians, p99 and ratios, then each target with met / not met."""
+    print(f"{'case':<72} {'median µs':>10} {'p99 µs':>10} {'calls':>7}  ratio")
+    for c in results["cases"]:
+        ratio = _ratio_text(_ratio_of(results["ratios"], c["key"]))
+        times = f"{c['median_us']:>10.2f} {c['p99_us']:>10.2f} {c['calls']:>7}"
+        print(f"{c['label'][:72]:<72} {times}  {ratio}")
+    print("\ntargets:")
+    for t in results["targets"]:
+        value = "   –  " if t["value"] is None else f"{t['value']:6.3g}"
+        met = "skipped" if t["met"] is None else ("met" if t["met"] else "NOT MET")
+        print(f"  {_target_label(t):<92} {value}  {met}")
+    bad = [a for a in results["agreement"] if not a["agrees"]]
+    for a in bad:
+        diff = f"{a['max_abs_diff']:.2e} (> {AGREEMENT_TOL:g})"
+        print(f"  note: {a['label']} differs from ours by {diff}")
+    for x in results["skipped"]:
+        print(f"  skipped {x['label']}: {x['reason']}")
+
+
+# --- entry points -----------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``mjcbf bench speed``."""
+    parser.add_argument(
+        "--out", type=Path, default=Path("benchmarks/results/speed"), help="output folder"
+    )
+    parser.add_argument("--quick", action="store_true", help="tiny run (a few hundred calls)")
+    parser.add_argument("--calls", type=int, default=None, help="timed calls per case (max)")
+    parser.add_argument(
+        "--seconds-per-case", type=float, default=None, help="time budget per case [s]"
+    )
+    parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds")
+    parser.add_argument("--no-peers", action="store_true", help="skip qpsolvers, cvxpy, cbfpy")
+    parser.add_argument("--no-plot", action="store_true", help="do not draw medians.png")
+
+
+def settings_from(args: argparse.Namespace) -> Settings:
+    """The measurement settings: the defaults, the quick ones, then explicit options."""
+    base = (
+        Settings(
+            calls=200,
+            min_calls=20,
+            seconds_per_case=0.06,
+            rounds=2,
+            warmup=10,
+            check_states=2,
+            quick=True,
+        )
+        if getattr(args, "quick", False)
+        else Settings()
+    )
+    calls = args.calls if getattr(args, "calls", None) else base.calls
+    seconds = getattr(args, "seconds_per_case", None) or base.seconds_per_case
+    rounds = getattr(args, "rounds", None) or base.rounds
+    return Settings(
+        calls=calls,
+        min_calls=min(base.min_calls, calls),
+        seconds_per_case=seconds,
+        rounds=rounds,
+        warmup=base.warmup,
+        check_states=base.check_states,
+        quick=base.quick,
+    )
+
+
+def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True) -> dict[str, Any]:
+    """Set up every case, measure them side by side, and return the results (JSON-ready)."""
+    from mjcbf.envs import build_model
+
+    t_start = time.perf_counter()
+    machine = machine_info()
+    model = build_model()
+    problems = make_problems(model)
+    if progress:
+        print("setting up cases ...", file=sys.stderr, flush=True)
+    cases = mujoco_cases(model) + our_cases(model, problems)
+    agreement: list[dict[str, Any]] = []
+    skipped: list[dict[str, Any]] = []
+    if peers:
+        peer_cases, agreement, skipped = build_peers(model, problems, settings)
+        cases += peer_cases
+    else:
+        skipped.append({"key": "peers", "label": "all peers", "reason": "--no-peers"})
+    e_cases, envs = env_cases()
+    cases += e_cases
+    if progress:
+        print(f"timing {len(cases)} cases ...", file=sys.stderr, flush=True)
+    measure(cases, settings, progress)
+    overhead = summarize(_time_calls(_noop, 20000, time.perf_counter_ns() + int(5e8), 1000))
+
+    try:
+        machine["loadavg_at_end"] = list(os.getloadavg())
+    except OSError:
+        machine["loadavg_at_end"] = []
+    records: list[dict[str, Any]] = []
+    for case in cases:
+        records.append(
+            {
+                "key": case.key,
+                "label": case.label,
+                "group": case.group,
+                "problem": case.problem,
+                **summarize(case.samples),
+                "info": case.info,
+            }
+        )
+    medians = {r["key"]: r["median_us"] for r in records}
+    for env, case in zip(envs, e_cases, strict=True):
+        record = next(r for r in records if r["key"] == case.key)
+        record["info"]["steps_including_warmup"] = env.steps
+        record["info"]["cost_steps"] = env.cost
+        if env.wrapped:
+            record["info"]["filter_active_fraction"] = env.active / max(1, env.steps)
+
+    data = state_data(model, Q0, QD0)
+    answers = {}
+    for key, problem in problems.items():
+        res = problem.cbf.filter(data, np.array(U_NOMINAL))
+        qp, _ = problem.cbf.build_qp(data, np.array(U_NOMINAL))
+        norms = np.linalg.norm(qp.L, axis=1)
+        active_rows = int(np.sum(np.abs(qp.L @ res.u - qp.b) <= 1e-7 * norms))
+        answers[key] = {
+            "label": problem.label,
+            "spheres": [{"center": list(c), "radius": r} for c, r in problem.spheres],
+            "ctrl_bounds": problem.bounded,
+            "u": res.u.tolist(),
+            "solver": res.solver,
+            "h_tilde_min": res.h,
+            "V_min": res.V,
+            "rows_violated_by_nominal": int(np.sum(qp.L @ qp.u_nominal < qp.b)),
+            "rows_active_at_answer": active_rows,
+        }
+    description = (
+        "paper arm (gear 100, ctrlrange [-1, 1], g = 0, RK4 1 ms), q = (-π/2 - 0.16, -π/12) rad, "
+        f"q̇ = {list(QD0)} rad/s, û = {list(U_NOMINAL)}, τ_d = {TAU_D} s, α(h̃) = {ALPHA}·h̃; "
+        "P1: one sphere (0, -2) r 0.2 m, no ctrl bounds; P2: the same with the ctrl box; "
+        "P8: eight spheres and the ctrl box"
+        + f" ({answers['P8']['rows_active_at_answer']} rows active at the answer, "
+        f"{answers['P8']['rows_violated_by_nominal']} violated by û)."
+    )
+    notes = [
+        "Peers of P1/P2/P8 through qpsolvers and cvxpy are timed end to end: our build_qp (the "
+        "MuJoCo rows) plus their solve, i.e. our filter with the solver swapped; cbfpy is timed "
+        "as CBF.safety_filter(z, û), its own JAX dynamics included, plus np.asarray of the answer.",
+        "cbfpy relaxes its QP (relax_qp=True, its default; ElastiQP has no hard form); its L1 "
+        "penalties (1e3 rows, 1e5 bounds) are exact here, so the relaxed answer is the QP's.",
+        "The sampled filter is timed at a fixed state: it keeps its previous answer and "
+        "linearizes there, so each call is one linearization (nu + 1 one-period simulations) "
+        "and a solve, without the re-linearization a moving state may add.",
+    ]
+    return {
+        "schema": SCHEMA,
+        "machine": machine,
+        "settings": {
+            "calls": settings.calls,
+            "min_calls": settings.min_calls,
+            "seconds_per_case": settings.seconds_per_case,
+            "rounds": settings.rounds,
+            "warmup": settings.warmup,
+            "check_states": settings.check_states,
+            "quick": settings.quick,
+            "timer": "time.perf_counter_ns around each call",
+            "gc_disabled_during_timing": True,
+            "timer_overhead_median_us": overhead["median_us"],  # an empty call, not subtracted
+            "wall_s": time.perf_counter() - t_start,
+        },
+        "problem": {
+            "description": description,
+            "q": list(Q0),
+            "qd": list(QD0),
+            "u_nominal": list(U_NOMINAL),
+            "time_headway_s": TAU_D,
+            "alpha_per_s": ALPHA,
+            "problems": answers,
+        },
+        "cases": records,
+        "ratios": compute_ratios(medians, cases),
+        "targets": evaluate_targets(medians, skipped, settings.quick),
+        "agreement": agreement,
+        "skipped": skipped,
+        "notes": notes,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    """``mjcbf bench speed``: measure, print, write results.json, results.md and medians.png."""
+    settings = settings_from(args)
+    results = run_benchmark(settings, peers=not getattr(args, "no_peers", False))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results["settings"]["wall_s"] = round(results["settings"]["wall_s"], 1)
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    (out / "results.md").write_text(render_markdown(results), encoding="utf-8")
+    written = [out / "results.json", out / "results.md"]
+    if not getattr(args, "no_plot", False):
+        plot(results, out / "medians.png")
+        written.append(out / "medians.png")
+    print_summary(results)
+    for path in written:
+        print(f"  wrote {path}")
+    return 0
