@@ -3,9 +3,11 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.stamp-install
 GL_STAMP := $(VENV)/.stamp-gl
-EXTRAS ?= dev
+# dev: tests and lint; ray: the Ray backend of `mjcbf bench violations` (tested);
+# peers: the alternatives `mjcbf bench speed` compares with (cvxpy, cbfpy + JAX), for `make bench`.
+EXTRAS ?= dev,ray
+STAMP = $(VENV)/.stamp-install-$(EXTRAS)
 
 .PHONY: setup gl demo test lint bench clean
 
@@ -44,8 +46,10 @@ lint: setup
 test: setup lint
 	$(PY) -m pytest
 
+bench: EXTRAS = dev,ray,peers
 bench: setup
 	$(PY) -m mjcbf.cli bench speed --out benchmarks/results/speed
+	$(PY) -m mjcbf.cli bench violations --out benchmarks/results/violations
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache

@@ -318,8 +318,8 @@ def _describe(results: dict[str, Any]) -> list[str]:
         f"- Run: `{s['size']}` size, {s['episodes']} episodes x {s['configurations']} "
         f"configurations = {s['runs']} runs of {s['duration_s']:g} s "
         f"({s['simulated_s']:g} s simulated), seed {s['seed']}, backend `{s['backend']}`, "
-        f"{s['workers']} workers. Sizes: default 12 episodes (each policy x reference x gravity "
-        "once) x 20 configurations, sized for 5 minutes on 2 cores; `--full` 50 episodes = "
+        f"{s['workers']} workers. Sizes: default 24 episodes (each policy x reference x gravity "
+        "twice) x 20 configurations, sized for 5 minutes on 2 cores; `--full` 50 episodes = "
         "1000 runs of 10 s; `--quick` 3 episodes of 2 s.",
         f"- Time: {results['wall_time_s']:.0f} s wall, {results['cpu_s']:.0f} CPU-s in the runs "
         f"({results['cpu_s'] / max(s['workers'], 1):.0f} s if the {s['workers']} workers had "

@@ -45,7 +45,7 @@ FILTERS = ("none", "continuous", "sampled")
 UNLIMITED_TORQUE = 20.0 * NOMINAL_TORQUE  # [N m] actuator range "without torque limits"
 ALPHA = 1.0  # γ of α(h̃) = γ h̃ [1/s]
 DURATION = 10.0  # [s] per episode
-DEFAULT_EPISODES = 12  # x 20 configurations (see results.md for what fits the 5-minute budget)
+DEFAULT_EPISODES = 24  # x 20 configurations = 480 runs of 10 s: sized for 5 minutes on 2 cores
 FULL_EPISODES = 50  # x 20 configurations = 1000 runs of 10 s
 QUICK_EPISODES, QUICK_DURATION = 3, 2.0
 TIME_BINS_US = np.logspace(-1.0, 7.0, 801)  # [µs] edges of the filter-time histogram (2.3 % wide)

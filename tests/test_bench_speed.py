@@ -1,0 +1,134 @@
+"""``mjcbf bench speed --quick``: the output files, their schema, finite positive ratios.
+
+No timing is asserted (a shared 2-core machine makes any threshold flaky); the targets are the
+benchmark's business, reported as met / not met in results.json.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from mjcbf.bench import speed
+from mjcbf.cli import main
+
+CASE_KEYS = {"key", "label", "group", "problem", "median_us", "p99_us", "mean_us", "min_us"}
+REQUIRED_CASES = {
+    "floor",
+    "filter_P1",
+    "filter_P2",
+    "filter_P8",
+    "filter_P2_sampled",
+    "env_step_raw",
+    "env_step_wrapped",
+    "env_step_wrapped_continuous",
+}
+
+
+def _positive(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], int]:
+    out = tmp_path_factory.mktemp("speed")
+    rc = main(["bench", "speed", "--quick", "--out", str(out)])
+    results = json.loads((out / "results.json").read_text(encoding="utf-8"))
+    return out, results, rc
+
+
+def test_quick_run_writes_json_table_and_plot(quick_run: tuple[Path, dict[str, Any], int]) -> None:
+    out, results, rc = quick_run
+    assert rc == 0
+    assert results["schema"] == speed.SCHEMA
+    assert results["settings"]["quick"] is True
+    table = (out / "results.md").read_text(encoding="utf-8")
+    assert "| case | median [µs] | p99 [µs] | calls | ratio |" in table
+    assert (out / "medians.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_machine_info_is_recorded(quick_run: tuple[Path, dict[str, Any], int]) -> None:
+    machine = quick_run[1]["machine"]
+    assert machine["cpu_model"]
+    assert machine["usable_cores"] >= 1
+    for name in ("mujoco", "numpy"):
+        assert machine["versions"][name]
+    assert machine["python"] and machine["date_utc"]
+
+
+def test_every_case_has_positive_finite_times(quick_run: tuple[Path, dict[str, Any], int]) -> None:
+    cases = quick_run[1]["cases"]
+    assert REQUIRED_CASES <= {c["key"] for c in cases}
+    for case in cases:
+        assert CASE_KEYS <= case.keys(), case["key"]
+        assert case["group"] in ("mujoco", "ours", "peer", "env")
+        assert case["calls"] >= 1
+        for stat in ("median_us", "p99_us", "mean_us", "min_us"):
+            assert _positive(case[stat]), (case["key"], stat, case[stat])
+        assert case["min_us"] <= case["median_us"] <= case["p99_us"]
+    assert len({c["key"] for c in cases}) == len(cases)
+
+
+def test_every_ratio_is_finite_and_positive(quick_run: tuple[Path, dict[str, Any], int]) -> None:
+    results = quick_run[1]
+    keys = {c["key"] for c in results["cases"]}
+    medians = {c["key"]: c["median_us"] for c in results["cases"]}
+    assert results["ratios"]
+    for r in results["ratios"]:
+        assert _positive(r["value"]), r
+        assert r["numerator"] in keys and r["denominator"] in keys
+        assert r["value"] == pytest.approx(medians[r["numerator"]] / medians[r["denominator"]])
+    # every non-floor case has its ratio (to the floor, to our filter, or to the raw step)
+    with_ratio = {r["numerator"] for r in results["ratios"]}
+    assert keys - {"floor", "env_step_raw"} <= with_ratio
+
+
+def test_targets_are_evaluated_or_say_why_not(quick_run: tuple[Path, dict[str, Any], int]) -> None:
+    targets = quick_run[1]["targets"]
+    assert {t["key"] for t in targets} == {t.key for t in speed.TARGETS}
+    official = {t["key"] for t in targets if t["official"]}
+    assert {"one_sphere_vs_floor", "eight_spheres_vs_floor", "wrapped_vs_raw_step"} <= official
+    for t in targets:
+        if t["value"] is None:
+            assert t["met"] is None and t["reason"], t
+        else:
+            assert _positive(t["value"]), t
+            assert isinstance(t["met"], bool)
+            expected = (
+                t["value"] <= t["threshold"] if t["op"] == "<=" else t["value"] >= t["threshold"]
+            )
+            assert t["met"] == expected
+    floor_targets = [t for t in targets if t["denominator"] in ("floor", "env_step_raw")]
+    assert all(t["value"] is not None for t in floor_targets)
+
+
+def test_peers_agree_or_are_skipped_with_a_reason(
+    quick_run: tuple[Path, dict[str, Any], int],
+) -> None:
+    results = quick_run[1]
+    measured = {c["key"] for c in results["cases"] if c["group"] == "peer"}
+    checked = {a["key"] for a in results["agreement"]}
+    assert measured == checked
+    for a in results["agreement"]:
+        assert a["states"] >= 1
+        assert math.isfinite(a["max_abs_diff"]) and a["max_abs_diff"] >= 0.0
+        assert a["agrees"] == (a["max_abs_diff"] <= speed.AGREEMENT_TOL)
+    for s in results["skipped"]:
+        assert s["reason"], s
+    # the exact QP solvers must reproduce our answer where they ran
+    for a in results["agreement"]:
+        if a["key"].startswith(("qpsolvers_daqp", "qpsolvers_quadprog", "cvxpy_clarabel")):
+            assert a["agrees"], a
+
+
+def test_benchmark_state_is_active(quick_run: tuple[Path, dict[str, Any], int]) -> None:
+    problems = quick_run[1]["problem"]["problems"]
+    assert set(problems) == {"P1", "P2", "P8"}
+    for p in problems.values():
+        assert p["rows_violated_by_nominal"] >= 1
+        assert p["rows_active_at_answer"] >= 1
+    assert problems["P8"]["rows_active_at_answer"] >= 2
