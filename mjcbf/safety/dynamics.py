@@ -167,6 +167,7 @@ class PointDynamics:
             self.actuators.B(mujoco.MjData(model)).T if self.actuators.constant else 0.0
         )
         self.sol = np.zeros((nu + 1, nv))  # M⁻¹ [Bᵀ; cᵀ], by mj_solveM
+        self._c = self._rhs[nu]  # c = qfrc_smooth − qfrc_actuator + c_act [N m]
         self._nu = nu
 
     def position(self, data: mujoco.MjData) -> Array:
@@ -183,17 +184,21 @@ class PointDynamics:
 
     def prepare(self, data: mujoco.MjData) -> Array:
         """Run the MuJoCo queries into the reused buffers ``jacs`` (J, J̇) and ``sol``
-        (M⁻¹[Bᵀ; cᵀ]); return p [m] (a view). Valid after ``mj_forward``."""
+        (M⁻¹[Bᵀ; cᵀ]); return p [m] (a view). Valid after ``mj_forward``. The filter's hot path:
+        the calls are written out rather than through ``position``/``jacobian``."""
         m, nu, rhs = self.model, self._nu, self._rhs
-        p = self.position(data)
-        self.jacobian(data)  # into jacs[:3]
-        mujoco.mj_jacDot(m, data, self._jacdot, None, p, self.body)  # into jacs[3:]
+        if self.kind == "site":
+            p = data.site_xpos[self.id]
+            mujoco.mj_jacSite(m, data, self._jacp, None, self.id)
+        else:
+            p = data.xpos[self.id]
+            mujoco.mj_jacBody(m, data, self._jacp, None, self.id)
+        mujoco.mj_jacDot(m, data, self._jacdot, None, p, self.body)
         if not self.actuators.constant:
             rhs[:nu] = self.actuators.B(data).T
-        c = rhs[nu]
-        np.subtract(data.qfrc_smooth, data.qfrc_actuator, out=c)
+        np.subtract(data.qfrc_smooth, data.qfrc_actuator, out=self._c)
         if self.actuators.has_bias:
-            c += self.actuators.c_act(data)
+            self._c += self.actuators.c_act(data)
         mujoco.mj_solveM(m, data, self.sol, rhs)
         return p
 

@@ -177,19 +177,9 @@ class CBFFilter:
         one_row = self._closed_form and m == 1 and discretization == "continuous"
         # γ of a linear α(h̃) = γ h̃: the compiled one-row path; None: the general path
         self._gain = None if callable(alpha) or not one_row else float(alpha)
-        lo, hi = self.bounds if self.bounds is not None else (np.zeros(self.nu), np.zeros(self.nu))
-        self._work = _Workspace(
-            v=np.zeros(3),
-            jdq=np.zeros(3),
-            JMinvB=np.zeros((3, self.nu)),
-            JMinvc=np.zeros(3),
-            lo=lo,
-            hi=hi,
-            L=np.zeros((1, self.nu)),
-            a=np.zeros(1),
-            h=np.zeros(1),
-            V=np.zeros(1),
-        )
+        # the ctrl box of the compiled path: NaN = unbounded
+        self._box = np.full((2, self.nu), np.nan) if self.bounds is None else np.array(self.bounds)
+        self._one_row_solver = "closed_form" if self.bounds is None else "closed_form_box"
         self._last_u: Array | None = None
         self._qp_solver: MultiRowSolver
         if solver == "auto":
@@ -232,12 +222,14 @@ class CBFFilter:
     def filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
         """The safe ctrl closest to ``u_nominal``; ``data`` must be current (``mj_forward``)."""
         u_hat = np.asarray(u_nominal, dtype=np.float64)
-        if u_hat.shape != (self.nu,) or not np.isfinite(u_hat).all():
+        if u_hat.shape != (self.nu,):
             raise InvalidActionError(
                 f"u_nominal must be {self.nu} finite numbers, got {np.asarray(u_nominal)!r}"
             )
         if self._gain is not None:  # the paper's case: one row, α linear, solved exactly
-            return self._filter_one_row(data, u_hat, self._gain)
+            return self._filter_one_row(data, u_hat, self._gain)  # checks finiteness itself
+        if not np.isfinite(u_hat).all():
+            raise InvalidActionError(f"u_nominal must be {self.nu} finite numbers, got {u_hat!r}")
         # Sampled-data rows are linearized where the answer is expected: at the previous answer
         # (the filter's answer moves little between control periods), else at û clipped.
         u_ref = self._clip(u_hat) if self._last_u is None else self._last_u
@@ -253,34 +245,27 @@ class CBFFilter:
 
     def _filter_one_row(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
         """The hot path: MuJoCo queries, then one compiled kernel for the row and projection."""
-        w, dyn = self._work, self.dynamics
+        dyn = self.dynamics
         p = dyn.prepare(data)
         u = np.empty(self.nu)
-        feasible, slack = kernels.filter_one_row(
-            p,
-            dyn.jacs,
-            data.qvel,
-            dyn.sol,
-            w.v,
-            w.jdq,
-            w.JMinvB,
-            w.JMinvc,
-            *self._packed,
-            self.tau_d,
-            gain,
-            u_hat,
-            w.lo,
-            w.hi,
-            self.bounds is not None,
-            w.L,
-            w.a,
-            w.h,
-            w.V,
-            u,
+        code, slack, correction, h, V = kernels.filter_one_row(
+            p, dyn.jacs, data.qvel, dyn.sol, *self._packed, self.tau_d, gain, u_hat, self._box, u
         )
-        solver = "closed_form" if self.bounds is None else "closed_form_box"
-        solution = Solution(u=u, feasible=bool(feasible), slack=float(slack), solver=solver)
-        return _result(u_hat, solution, float(w.h[0]), float(w.V[0]))
+        if code == 2:
+            raise InvalidActionError(f"u_nominal must be {self.nu} finite numbers, got {u_hat!r}")
+        feasible = code == 0
+        active = correction > 0.0
+        return FilterResult(
+            u=u,
+            active=active,
+            h=h,
+            V=V,
+            correction=correction,
+            feasible=feasible,
+            status=("filtered" if active else "nominal") if feasible else "infeasible",
+            slack=slack,
+            solver=self._one_row_solver,
+        )
 
     def _clip(self, u: Array) -> Array:
         """u clipped to the ctrl bounds (u itself when unbounded)."""
@@ -308,21 +293,6 @@ class CBFFilter:
         if _nominal_is_safe(qp):
             return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
         return solver.solve(qp)
-
-
-class _Workspace(NamedTuple):
-    """Buffers of the compiled one-row path, allocated once."""
-
-    v: Array
-    jdq: Array
-    JMinvB: Array
-    JMinvc: Array
-    lo: Array
-    hi: Array
-    L: Array
-    a: Array
-    h: Array
-    V: Array
 
 
 def _result(u_hat: Array, solution: Solution, h: float, V: float) -> FilterResult:

@@ -207,36 +207,26 @@ def project_halfspace_box(u_hat, L, b, lo, hi, u):
 
 
 @njit(cache=True, nogil=True)
-def filter_one_row(
-    p,
-    jacs,
-    qvel,
-    sol,
-    v,
-    jdq,
-    JMinvB,
-    JMinvc,
-    kinds,
-    geoms,
-    dims,
-    sizes,
-    tau_d,
-    gamma,
-    u_hat,
-    lo,
-    hi,
-    bounded,
-    L,
-    a,
-    h,
-    V,
-    u,
-):
-    """The paper's filter in one call: rows (Eqs. 8-13) with α(h̃) = γ h̃, then the exact
-    projection (Eq. 14/15), with or without the ctrl box. Returns (feasible, slack)."""
+def filter_one_row(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, u_hat, box, u):
+    """The paper's filter in one call: the row (Eqs. 8-13) with α(h̃) = γ h̃, then the exact
+    projection (Eqs. 14-15) into ``u``, inside ``box`` (shape (2, nu): lo, hi) unless its first
+    entry is NaN. Returns (code, slack, ‖u − û‖, h̃, V): code 0 feasible, 1 infeasible, 2 û not
+    finite (nothing computed)."""
+    nu = u_hat.shape[0]
+    for i in range(nu):
+        if not math.isfinite(u_hat[i]):
+            return 2, 0.0, 0.0, 0.0, 0.0
+    v, jdq, JMinvc = np.empty(3), np.empty(3), np.empty(3)
+    JMinvB = np.empty((3, nu))
+    L, a, h, V = np.empty((1, nu)), np.empty(1), np.empty(1), np.empty(1)
     point_rates(jacs, qvel, sol, v, jdq, JMinvB, JMinvc)
     barrier_rows(p, v, jdq, JMinvB, JMinvc, kinds, geoms, dims, sizes, tau_d, L, a, h, V)
     b = -(a[0] + gamma * h[0])
-    if bounded:
-        return project_halfspace_box(u_hat, L[0], b, lo, hi, u)
-    return project_halfspace(u_hat, L[0], b, u)
+    if math.isnan(box[0, 0]):
+        feasible, slack = project_halfspace(u_hat, L[0], b, u)
+    else:
+        feasible, slack = project_halfspace_box(u_hat, L[0], b, box[0], box[1], u)
+    correction = 0.0
+    for i in range(nu):
+        correction += (u[i] - u_hat[i]) ** 2
+    return (0 if feasible else 1), slack, math.sqrt(correction), h[0], V[0]
