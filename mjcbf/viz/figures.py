@@ -126,6 +126,30 @@ def _time_axis(ax: Axes, runs: Sequence[Run]) -> None:
     ax.grid(True, alpha=0.3)
 
 
+def _zero_crossing_figure(
+    runs: Sequence[Run],
+    key: str,
+    ylabel: str,
+    title: str,
+    zero_label: str,
+    size: tuple[int, int, float],
+) -> Figure:
+    """``run.trajectory[key]`` against t for each run, with its zero line (h̃ and V)."""
+    runs = _check_runs(runs)
+    figure = _figure(*size)
+    ax = figure.add_subplot()
+    for run, label, colour in zip(runs, _labels(runs), _colours(runs), strict=True):
+        ax.plot(run.trajectory["t"], run.trajectory[key], color=colour, linewidth=1.5, label=label)
+    _zero_line(ax, zero_label)
+    _time_axis(ax, runs)
+    ax.set_ylim(*_limits([run.trajectory[key] for run in runs], include_zero=True))
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel(ylabel)
+    ax.set_title(_title(title, runs))
+    ax.legend(loc="best")
+    return figure
+
+
 # --- figures --------------------------------------------------------------------------------
 def h_figure(
     runs: Sequence[Run], width_px: int = 1200, height_px: int = 600, dpi: float = 100
@@ -141,19 +165,14 @@ def h_figure(
         height_px: Figure height [px].
         dpi: Dots per inch of the PNG.
     """
-    runs = _check_runs(runs)
-    figure = _figure(width_px, height_px, dpi)
-    ax = figure.add_subplot()
-    for run, label, colour in zip(runs, _labels(runs), _colours(runs), strict=True):
-        ax.plot(run.trajectory["t"], run.trajectory["h"], color=colour, linewidth=1.5, label=label)
-    _zero_line(ax, r"$\tilde{h} = 0$ (safe set boundary)")
-    _time_axis(ax, runs)
-    ax.set_ylim(*_limits([run.trajectory["h"] for run in runs], include_zero=True))
-    ax.set_xlabel("time t [s]")
-    ax.set_ylabel(r"barrier $\tilde{h} = V + \tau_d \dot V$ [m]")
-    ax.set_title(_title(r"Barrier $\tilde{h}(t)$", runs))
-    ax.legend(loc="best")
-    return figure
+    return _zero_crossing_figure(
+        runs,
+        "h",
+        ylabel=r"barrier $\tilde{h} = V + \tau_d \dot V$ [m]",
+        title=r"Barrier $\tilde{h}(t)$",
+        zero_label=r"$\tilde{h} = 0$ (safe set boundary)",
+        size=(width_px, height_px, dpi),
+    )
 
 
 def V_figure(
@@ -167,19 +186,14 @@ def V_figure(
         height_px: Figure height [px].
         dpi: Dots per inch of the PNG.
     """
-    runs = _check_runs(runs)
-    figure = _figure(width_px, height_px, dpi)
-    ax = figure.add_subplot()
-    for run, label, colour in zip(runs, _labels(runs), _colours(runs), strict=True):
-        ax.plot(run.trajectory["t"], run.trajectory["V"], color=colour, linewidth=1.5, label=label)
-    _zero_line(ax, "V = 0 (obstacle surface)")
-    _time_axis(ax, runs)
-    ax.set_ylim(*_limits([run.trajectory["V"] for run in runs], include_zero=True))
-    ax.set_xlabel("time t [s]")
-    ax.set_ylabel("distance to obstacle surface V [m]")
-    ax.set_title(_title("Distance to the obstacle V(t)", runs))
-    ax.legend(loc="best")
-    return figure
+    return _zero_crossing_figure(
+        runs,
+        "V",
+        ylabel="distance to obstacle surface V [m]",
+        title="Distance to the obstacle V(t)",
+        zero_label="V = 0 (obstacle surface)",
+        size=(width_px, height_px, dpi),
+    )
 
 
 def q_figure(
