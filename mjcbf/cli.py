@@ -64,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="compare both paper scenarios into --out (make demo)")
     demo.add_argument("--out", type=Path, default=Path("out"))
     demo.add_argument("--quiet", action="store_true")
+    demo.add_argument("--duration", type=_positive_float, default=None, help="simulated time [s]")
     return parser
 
 
@@ -139,11 +140,32 @@ def compare(args: argparse.Namespace) -> int:
     return 0
 
 
+DEMO_SCENARIOS = ("paper", "paper-vertical")
+
+
+def _compare_quietly(argv: list[str]) -> int:
+    """One demo scenario in a worker process (no progress bars: the parent shows one)."""
+    return compare(build_parser().parse_args([*argv, "--quiet"]))
+
+
 def demo(args: argparse.Namespace) -> int:
-    parser = build_parser()
-    for scenario in ("paper", "paper-vertical"):
-        argv = ["compare", "--scenario", scenario, "--out", str(args.out / scenario)]
-        compare(parser.parse_args(argv + (["--quiet"] if args.quiet else [])))
+    """``mjcbf compare`` for both paper scenarios, one process each (two cores, half the time)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    duration = [] if args.duration is None else ["--duration", str(args.duration)]
+    jobs = [
+        ["compare", "--scenario", s, "--out", str(args.out / s), *duration] for s in DEMO_SCENARIOS
+    ]
+    context = multiprocessing.get_context("spawn")  # no GL or MuJoCo state crosses a fork
+    with ProcessPoolExecutor(max_workers=len(jobs), mp_context=context) as pool:
+        futures = [pool.submit(_compare_quietly, job) for job in jobs]
+        done = as_completed(futures)
+        for future in tqdm(done, total=len(jobs), desc="demo scenarios", disable=args.quiet):
+            if future.result() != 0:
+                return 1
     print(f"demo outputs are under {args.out}/")
     return 0
 

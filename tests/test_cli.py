@@ -51,3 +51,15 @@ def test_bad_scenario_is_refused_with_the_choices(capsys: pytest.CaptureFixture[
     assert (
         "invalid choice: 'moon' (choose from 'paper', 'paper-vertical')" in capsys.readouterr().err
     )
+
+
+def test_demo_writes_both_scenarios_side_by_side(tmp_path: Path) -> None:
+    assert main(["demo", "--out", str(tmp_path), "--duration", "0.4", "--quiet"]) == 0
+    for scenario in ("paper", "paper-vertical"):
+        folder = tmp_path / scenario
+        assert (folder / "video.mp4").stat().st_size > 0
+        for name in ("film_strip", "q", "torque", "h", "V"):
+            assert (folder / "figures" / f"{name}.png").is_file()
+        for run in ("unfiltered", "filtered"):
+            summary = json.loads((folder / run / "summary.json").read_text())
+            assert summary["filter"] is (run == "filtered") and summary["steps"] == 400
