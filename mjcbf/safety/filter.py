@@ -177,6 +177,8 @@ class CBFFilter:
         one_row = self._closed_form and m == 1 and discretization == "continuous"
         # γ of a linear α(h̃) = γ h̃: the compiled one-row path; None: the general path
         self._gain = None if callable(alpha) or not one_row else float(alpha)
+        several = solver == "auto" and m > 1 and discretization == "continuous"
+        self._rows_gain = None if callable(alpha) or not several else float(alpha)
         # the ctrl box of the compiled path: NaN = unbounded
         self._box = np.full((2, self.nu), np.nan) if self.bounds is None else np.array(self.bounds)
         self._one_row_solver = "closed_form" if self.bounds is None else "closed_form_box"
@@ -230,6 +232,8 @@ class CBFFilter:
             return self._filter_one_row(data, u_hat, self._gain)  # checks finiteness itself
         if not np.isfinite(u_hat).all():
             raise InvalidActionError(f"u_nominal must be {self.nu} finite numbers, got {u_hat!r}")
+        if self._rows_gain is not None:  # several rows, continuous, α linear: compiled rows
+            return self._filter_rows(data, u_hat, self._rows_gain)
         # Sampled-data rows are linearized where the answer is expected: at the previous answer
         # (the filter's answer moves little between control periods), else at û clipped.
         u_ref = self._clip(u_hat) if self._last_u is None else self._last_u
@@ -266,6 +270,18 @@ class CBFFilter:
             slack=slack,
             solver=self._one_row_solver,
         )
+
+    def _filter_rows(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
+        """Several obstacles: the rows from one compiled kernel, then the QP."""
+        dyn, m = self.dynamics, len(self.obstacles)
+        p = dyn.prepare(data)
+        L, b, h, V = np.empty((m, self.nu)), np.empty(m), np.empty(m), np.empty(m)
+        kernels.cbf_rows(
+            p, dyn.jacs, data.qvel, dyn.sol, *self._packed, self.tau_d, gain, L, b, h, V
+        )
+        lo, hi = self.bounds if self.bounds is not None else (None, None)
+        solution = self._solve_rows(QP(u_nominal=u_hat, L=L, b=b, lo=lo, hi=hi), self._qp_solver)
+        return _result(u_hat, solution, float(h.min()), float(V.min()))
 
     def _clip(self, u: Array) -> Array:
         """u clipped to the ctrl bounds (u itself when unbounded)."""

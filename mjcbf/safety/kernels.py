@@ -207,6 +207,20 @@ def project_halfspace_box(u_hat, L, b, lo, hi, u):
 
 
 @njit(cache=True, nogil=True)
+def cbf_rows(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, L, b, h, V):
+    """Every obstacle's row as ``L u ≥ b`` with b = −(a + γ h̃) (Eqs. 8-13, α linear), from
+    MuJoCo's buffers (see :func:`point_rates`), into L (m, nu), b, h, V (m,)."""
+    nu = sol.shape[0] - 1
+    v, jdq, JMinvc = np.empty(3), np.empty(3), np.empty(3)
+    JMinvB = np.empty((3, nu))
+    a = np.empty(b.shape[0])
+    point_rates(jacs, qvel, sol, v, jdq, JMinvB, JMinvc)
+    barrier_rows(p, v, jdq, JMinvB, JMinvc, kinds, geoms, dims, sizes, tau_d, L, a, h, V)
+    for i in range(b.shape[0]):
+        b[i] = -(a[i] + gamma * h[i])
+
+
+@njit(cache=True, nogil=True)
 def filter_one_row(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, u_hat, box, u):
     """The paper's filter in one call: the row (Eqs. 8-13) with α(h̃) = γ h̃, then the exact
     projection (Eqs. 14-15) into ``u``, inside ``box`` (shape (2, nu): lo, hi) unless its first
@@ -230,3 +244,36 @@ def filter_one_row(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, 
     for i in range(nu):
         correction += (u[i] - u_hat[i]) ** 2
     return (0 if feasible else 1), slack, math.sqrt(correction), h[0], V[0]
+
+
+@njit(cache=True, nogil=True)
+def qp_arrays(u_hat, L, b, lo, hi, A, lower, upper, f):
+    """DAQP's arrays for min ½‖u‖² − ûᵀu s.t. lo ≤ u ≤ hi, L u ≥ b with every row scaled to unit
+    norm (the same feasible set, better conditioned), into A (m, nu), lower/upper (nu + m,), f."""
+    nu, m = u_hat.shape[0], b.shape[0]
+    for i in range(nu):
+        f[i] = -u_hat[i]
+        lower[i], upper[i] = lo[i], hi[i]
+    for r in range(m):
+        norm2 = 0.0
+        for i in range(nu):
+            norm2 += L[r, i] * L[r, i]
+        scale = 1.0 / max(math.sqrt(norm2), math.sqrt(_NORM_EPS))
+        for i in range(nu):
+            A[r, i] = L[r, i] * scale
+        lower[nu + r] = b[r] * scale
+
+
+@njit(cache=True, nogil=True)
+def clip_and_slack(x, L, b, lo, hi, u):
+    """u = clip(x, lo, hi); returns max(0, max_r b_r − L_r u), the rows' violation at u."""
+    nu, m = u.shape[0], b.shape[0]
+    for i in range(nu):
+        u[i] = min(max(x[i], lo[i]), hi[i])
+    slack = 0.0
+    for r in range(m):
+        gap = b[r]
+        for i in range(nu):
+            gap -= L[r, i] * u[i]
+        slack = max(slack, gap)
+    return slack

@@ -130,26 +130,42 @@ class DaqpQP:
 
         self.nu = nu
         self._solve_qp = daqp.solve
+        self._H = np.eye(nu)
+        self._unbounded = (np.full(nu, -_INF), np.full(nu, _INF))
+        self._buffers: dict[int, tuple[Array, Array, Array, Array, NDArray[np.int32]]] = {}
 
     def _run(self, H: Array, f: Array, A: Array, lo: Array, hi: Array) -> Array | None:
         sense = np.zeros(lo.size, dtype=np.int32)
         x, _, exitflag, _ = self._solve_qp(H, f, A, hi, lo, sense, **_DAQP_SETTINGS)
         return np.asarray(x, dtype=np.float64) if exitflag > 0 else None
 
+    def _arrays(self, m: int) -> tuple[Array, Array, Array, Array, NDArray[np.int32]]:
+        """Reused (A, lower, upper, f, sense) for nu simple bounds followed by m rows."""
+        if m not in self._buffers:
+            nu = self.nu
+            upper = np.full(nu + m, _INF)
+            sense = np.zeros(nu + m, np.int32)
+            self._buffers[m] = (np.zeros((m, nu)), np.zeros(nu + m), upper, np.zeros(nu), sense)
+        return self._buffers[m]
+
     def solve(self, qp: QP) -> Solution:
-        scaled = normalize_rows(qp)
+        lo, hi = (qp.lo, qp.hi) if qp.lo is not None and qp.hi is not None else self._unbounded
+        A, lower, upper, f, sense = self._arrays(qp.b.size)
+        kernels.qp_arrays(qp.u_nominal, qp.L, qp.b, lo, hi, A, lower, upper, f)
+        x, _, exitflag, _ = self._solve_qp(self._H, f, A, upper, lower, sense, **_DAQP_SETTINGS)
+        if exitflag <= 0:
+            return self._relaxed(qp, lo, hi, A, lower[self.nu :])
+        u = np.empty(self.nu)
+        slack = float(kernels.clip_and_slack(x, qp.L, qp.b, lo, hi, u))
+        return Solution(u=u, feasible=slack <= FEASIBILITY_TOL, slack=slack, solver="daqp")
+
+    def _relaxed(self, qp: QP, lo: Array, hi: Array, A_unit: Array, b_unit: Array) -> Solution:
+        """The hard problem is infeasible: relax the (unit) rows with a heavily weighted slack."""
         nu, m = self.nu, qp.b.size
-        lo = np.full(nu, -_INF) if qp.lo is None else qp.lo
-        hi = np.full(nu, _INF) if qp.hi is None else qp.hi
-        lower = np.concatenate([lo, scaled.b])
-        upper = np.concatenate([hi, np.full(m, _INF)])
-        x = self._run(np.eye(nu), -qp.u_nominal, scaled.L, lower, upper)
-        if x is not None:
-            return _result(qp, np.clip(x, lo, hi), "daqp")
         H = np.diag(np.concatenate([np.ones(nu), np.full(m, SLACK_WEIGHT)]))
         f = np.concatenate([-qp.u_nominal, np.zeros(m)])
-        A = np.hstack([scaled.L, np.eye(m)])
-        lower = np.concatenate([lo, np.zeros(m), scaled.b])
+        A = np.hstack([A_unit, np.eye(m)])
+        lower = np.concatenate([lo, np.zeros(m), b_unit])
         upper = np.concatenate([hi, np.full(m, _INF), np.full(m, _INF)])
         x = self._run(H, f, A, lower, upper)
         if x is None:
