@@ -174,11 +174,12 @@ class CBFFilter:
         self._closed_form = solver == "auto"
         self._full_solver: OsqpQP | None = None
         self._packed = pack_obstacles(self.obstacles)
-        one_row = self._closed_form and m == 1 and discretization == "continuous"
-        # γ of a linear α(h̃) = γ h̃: the compiled one-row path; None: the general path
-        self._gain = None if callable(alpha) or not one_row else float(alpha)
-        several = solver == "auto" and m > 1 and discretization == "continuous"
-        self._rows_gain = None if callable(alpha) or not several else float(alpha)
+        # γ of a linear α(h̃) = γ h̃ for the compiled paths (continuous rows, solver "auto"):
+        # one row solved in the kernel, or several rows from the kernel; None: the general path
+        compiled = self._closed_form and discretization == "continuous" and not callable(alpha)
+        gain = float(alpha) if compiled else None  # type: ignore[arg-type]
+        self._gain = gain if m == 1 else None
+        self._rows_gain = gain if m > 1 else None
         # the ctrl box of the compiled path: NaN = unbounded
         self._box = np.full((2, self.nu), np.nan) if self.bounds is None else np.array(self.bounds)
         self._one_row_solver = "closed_form" if self.bounds is None else "closed_form_box"
