@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from mjcbf.bench.machine import cpu_model, usable_cores
 from mjcbf.errors import MjcbfError
 
 RESULTS = "results.json"
@@ -136,21 +137,9 @@ def machine_info() -> dict[str, Any]:
     import gymnasium
     import mujoco
 
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        available = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        available = os.cpu_count() or 0
     return {
-        "cpu": cpu,
-        "cpus_available": available,
+        "cpu": cpu_model(),
+        "cpus_available": usable_cores(),
         "load_average_at_start": [round(x, 2) for x in os.getloadavg()]
         if hasattr(os, "getloadavg")
         else None,

@@ -45,6 +45,8 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from mjcbf.bench.machine import cpu_model, usable_cores
+
 Array = NDArray[np.float64]
 
 SCHEMA = "mjcbf.bench.speed/1"
@@ -983,19 +985,7 @@ def evaluate_targets(
 
 def machine_info() -> dict[str, Any]:
     """CPU model, cores, OS, Python and package versions, date (UTC) and load at the start."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count() or 0
+    cpu, usable = cpu_model(), usable_cores()
     packages = (
         "mujoco",
         "numpy",
