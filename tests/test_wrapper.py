@@ -181,3 +181,20 @@ def test_reacher_v5_fingertip_stays_out_of_a_sphere() -> None:
     assert wrapped.cbf.period == pytest.approx(0.02)  # RK4 10 ms, frame_skip 2
     _, _, _, _, info = wrapped.step(np.zeros(2))
     assert info["cbf"]["feasible"] and np.isfinite(info["cbf"]["h"])
+
+
+def test_runs_inside_async_make_vec() -> None:
+    envs = gym.make_vec(
+        mjcbf.ENV_ID,
+        num_envs=2,
+        vectorization_mode="async",
+        wrappers=[lambda env: SafeActionWrapper(env, [OBSTACLE])],
+    )
+    try:
+        envs.reset(seed=0)
+        for _ in range(5):
+            _, _, _, _, infos = envs.step(np.tile([0.0, -1.0], (2, 1)))
+        assert infos["cost"].shape == (2,) and infos["cbf"]["active"].shape == (2,)
+        envs.reset(seed=1)
+    finally:
+        envs.close()
