@@ -15,11 +15,11 @@ from tqdm import tqdm
 
 from mjcbf.envs.scenarios import Scenario, get_scenario
 from mjcbf.envs.two_link_arm import TwoLinkArmEnv
-from mjcbf.errors import InvalidParameterError
 from mjcbf.safety.barriers import Sphere
 from mjcbf.safety.controllers import PDController
 from mjcbf.safety.filter import CBFFilter
 from mjcbf.safety.wrapper import SafeActionWrapper
+from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
 TRAJECTORY_KEYS = ("t", "q", "qd", "u_nominal", "u", "h", "V", "active")
@@ -64,9 +64,9 @@ def run_scenario(config: RunConfig, progress: bool = True) -> Run:
     (nominal and applied) of that step, and h̃ and V recomputed from that state.
     """
     scenario = get_scenario(config.scenario)
-    duration = scenario.duration if config.duration is None else float(config.duration)
-    if not np.isfinite(duration) or duration <= 0.0:
-        raise InvalidParameterError(f"duration must be a finite number > 0 [s], got {duration!r}")
+    duration = positive(
+        "duration", scenario.duration if config.duration is None else config.duration, "[s]"
+    )
     base = TwoLinkArmEnv(
         m1=scenario.m1,
         m2=scenario.m2,

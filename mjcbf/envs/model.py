@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from mjcbf.errors import InvalidParameterError, UnknownNameError
+from mjcbf.validate import positive
 
 _ASSET = "two_link_arm.xml"
 _POINT_INERTIA = 1e-9  # [kg m^2] tiny rotational inertia of the point masses (<= 1e-8, see design)
@@ -29,13 +30,6 @@ MOTOR_NAMES = ("shoulder_motor", "elbow_motor")
 def asset_xml() -> str:
     """The MJCF text of the 2-link arm, read as package data (never relative to the CWD)."""
     return resources.files("mjcbf.assets").joinpath(_ASSET).read_text(encoding="utf-8")
-
-
-def _positive(name: str, value: float, unit: str) -> float:
-    value = float(value)
-    if not math.isfinite(value) or value <= 0.0:
-        raise InvalidParameterError(f"{name} must be a finite number > 0 {unit}, got {value!r}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -67,13 +61,13 @@ class ArmParameters:
     gear: float = 100.0
 
     def __post_init__(self) -> None:
-        _positive("m1", self.m1, "[kg]")
-        _positive("m2", self.m2, "[kg]")
-        _positive("l1", self.l1, "[m]")
-        _positive("l2", self.l2, "[m]")
-        _positive("timestep", self.timestep, "[s]")
-        _positive("obstacle_radius", self.obstacle_radius, "[m]")
-        _positive("gear", self.gear, "[N m per unit ctrl]")
+        positive("m1", self.m1, "[kg]")
+        positive("m2", self.m2, "[kg]")
+        positive("l1", self.l1, "[m]")
+        positive("l2", self.l2, "[m]")
+        positive("timestep", self.timestep, "[s]")
+        positive("obstacle_radius", self.obstacle_radius, "[m]")
+        positive("gear", self.gear, "[N m per unit ctrl]")
         if not math.isfinite(float(self.gravity)) or self.gravity < 0.0:
             raise InvalidParameterError(
                 f"gravity must be a finite number >= 0 [m/s^2] (it acts along -y), "

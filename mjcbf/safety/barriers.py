@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from mjcbf.errors import InvalidParameterError
 from mjcbf.safety import kernels
 from mjcbf.safety.dynamics import PointState
+from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
 _MIN_DISTANCE = 1e-12  # [m] below this the point sits at a sphere's centre; n is then arbitrary
@@ -70,13 +71,8 @@ class Sphere:
 
     def __post_init__(self) -> None:
         center = _vector("Sphere center", self.center, (2, 3))
-        radius = float(self.radius)
-        if not math.isfinite(radius) or radius <= 0.0:
-            raise InvalidParameterError(
-                f"Sphere radius must be a finite number > 0 [m], got {self.radius!r}"
-            )
         object.__setattr__(self, "center", tuple(center.tolist()))
-        object.__setattr__(self, "radius", radius)
+        object.__setattr__(self, "radius", positive("Sphere radius", self.radius, "[m]"))
 
     def surface(self, p: Sequence[float]) -> tuple[float, list[float]]:
         """(V, n): distance V = d − δ_o [m] and outward unit normal n = (p − y_o)/d, d = ‖p − y_o‖

@@ -10,6 +10,7 @@ from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidParameterError
 from mjcbf.safety.dynamics import ActuatorMap
+from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
 
@@ -35,9 +36,7 @@ class PDController:
                 "PDController needs nq == nv (hinge/slide joints), "
                 f"got nq={model.nq}, nv={model.nv}"
             )
-        for name, gain in (("kp", kp), ("kd", kd)):
-            if not np.isfinite(gain) or gain <= 0:
-                raise InvalidParameterError(f"{name} must be a finite number > 0, got {gain!r}")
+        kp, kd = positive("kp", kp, "[1/s^2]"), positive("kd", kd, "[1/s]")
         r = np.asarray(reference, dtype=np.float64)
         if r.shape != (model.nv,) or not np.all(np.isfinite(r)):
             raise InvalidParameterError(

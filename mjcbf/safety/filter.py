@@ -32,6 +32,7 @@ from mjcbf.safety.qp import (
     row_slack,
 )
 from mjcbf.safety.sampled import LINEARIZATION_MARGIN, OnePeriodPrediction
+from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
 Alpha = float | Callable[[float], float]
@@ -144,12 +145,7 @@ class CBFFilter:
     ) -> None:
         self.model = model
         self.obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
-        tau_d = float(time_headway)
-        if not math.isfinite(tau_d) or tau_d <= 0.0:
-            raise InvalidParameterError(
-                f"time_headway must be a finite number > 0 [s], got {time_headway!r}"
-            )
-        self.tau_d = tau_d
+        self.tau_d = tau_d = positive("time_headway", time_headway, "[s]")
         self.alpha = _alpha_function(alpha)
         self.dynamics = PointDynamics(model, point)
         self.bounds = resolve_ctrl_bounds(model, ctrl_bounds)

@@ -16,7 +16,6 @@ Per figure (one run, or two runs overlaid, e.g. unfiltered and filtered):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -31,6 +30,7 @@ from numpy.typing import NDArray
 
 from mjcbf.envs.analytic import elbow_position, forward_kinematics
 from mjcbf.errors import InvalidParameterError
+from mjcbf.validate import positive
 
 if TYPE_CHECKING:
     from mjcbf.simulate import Run
@@ -70,13 +70,7 @@ def _check_pixels(name: str, value: int) -> int:
 
 
 def _check_dpi(dpi: float) -> float:
-    try:
-        value = float(dpi)
-    except (TypeError, ValueError):
-        raise InvalidParameterError(f"dpi must be a finite number > 0, got {dpi!r}") from None
-    if not math.isfinite(value) or value <= 0.0:
-        raise InvalidParameterError(f"dpi must be a finite number > 0, got {dpi!r}")
-    return value
+    return positive("dpi", dpi)
 
 
 def run_label(run: Run) -> str:

@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from mjcbf.envs.analytic import forward_kinematics
 from mjcbf.errors import InvalidParameterError
+from mjcbf.validate import positive
 from mjcbf.viz import gl  # imported first by mjcbf/viz/__init__.py: MUJOCO_GL is already set
 
 if TYPE_CHECKING:
@@ -105,13 +106,7 @@ def check_fps(fps: float) -> float:
     Raises:
         InvalidParameterError: fps is not a finite number > 0.
     """
-    try:
-        value = float(fps)
-    except (TypeError, ValueError):
-        raise InvalidParameterError(f"fps must be a finite number > 0 [1/s], got {fps!r}") from None
-    if not math.isfinite(value) or value <= 0.0:
-        raise InvalidParameterError(f"fps must be a finite number > 0 [1/s], got {fps!r}")
-    return value
+    return positive("fps", fps, "[1/s]")
 
 
 # --- sampling and projection ------------------------------------------------------------------
