@@ -194,3 +194,18 @@ def test_erratum5_singular_arm_with_L_zero_is_handled() -> None:
         result = inside.filter(data, np.array([0.3, -0.1]))
     assert np.all(np.isfinite(result.u)) and not result.feasible
     assert result.status == "infeasible" and result.slack == pytest.approx(0.1)
+
+
+def test_pd_controller_is_eq5_at_the_current_state() -> None:
+    from mjcbf.envs import analytic
+    from mjcbf.safety import PDController
+
+    euler = build_model(ArmParameters(gravity=9.81, integrator="euler"))
+    pd = PDController(euler, reference=(-np.pi / 2, 0.0), kp=0.1, kd=0.05)
+    data = _at(euler, np.array([0.3, -0.4]), np.array([2.0, 1.0]))
+    for _ in range(10):  # with Euler, data.qM still belongs to the state before the last step
+        mujoco.mj_step(euler, data)
+    q, qd = data.qpos.copy(), data.qvel.copy()
+    M = analytic.mass_matrix(q, 1.0, 1.0, 1.0, 1.0)
+    tau = M @ (0.1 * (np.array([-np.pi / 2, 0.0]) - q) - 0.05 * qd)
+    np.testing.assert_allclose(pd(data) * 100.0, tau, rtol=0, atol=1e-8)  # ctrl = τ / gear

@@ -52,7 +52,11 @@ class PDController:
         )
 
     def torque(self, data: mujoco.MjData) -> Array:
-        """τ of Eq. 5 [N m]. Shape (nv,). Needs M(q) current (``mj_forward`` or ``mj_step``)."""
+        """τ of Eq. 5 [N m]. Shape (nv,).
+
+        M(q) is recomputed for the current qpos (``mj_fwdPosition``): after ``mj_step``
+        ``data.qM`` can still hold M of the previous state (it does with the Euler integrator)."""
+        mujoco.mj_fwdPosition(self.model, data)
         mujoco.mj_fullM(self.model, data, self._M)
         return np.asarray(
             self._M @ (self.kp * (self.reference - data.qpos) - self.kd * data.qvel),
