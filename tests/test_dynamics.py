@@ -159,3 +159,31 @@ def test_non_affine_actuators_are_refused(actuator: str, message: str) -> None:
     with pytest.raises(UnsupportedModelError) as err:
         CBFFilter(model, [Sphere((1.0, 0.0, 0.0), 0.1)], point="s")
     assert str(err.value) == message
+
+
+def test_joint_actuator_force_limits_are_refused() -> None:
+    xml = """<mujoco><worldbody><body><joint name="j" axis="0 0 1" actuatorfrcrange="-0.5 0.5"/>
+      <geom size="0.1" pos="0.5 0 0"/><site name="s" pos="0.5 0 0"/></body></worldbody>
+      <actuator><motor joint="j"/></actuator></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    with pytest.raises(UnsupportedModelError) as err:
+        CBFFilter(model, [Sphere((1.0, 0.0, 0.0), 0.1)], point="s")
+    assert str(err.value) == (
+        "joint 'j' limits the total actuator force on it (actuatorfrcrange); the clamp makes the "
+        "force non-affine in ctrl: remove actuatorfrcrange and limit ctrl with ctrlrange instead"
+    )
+
+
+def test_dh_dt_with_gravity_compensation_through_the_actuators(rng: np.random.Generator) -> None:
+    # MuJoCo adds qfrc_gravcomp to qfrc_actuator on joints with actuatorgravcomp: c must keep it.
+    xml = """<mujoco><option timestep="0.001" integrator="RK4" gravity="0 0 -9.81"/>
+      <worldbody><body name="a" gravcomp="1"><joint name="j1" axis="0 1 0" actuatorgravcomp="true"/>
+      <geom type="capsule" fromto="0 0 0 0.5 0 0" size="0.03" mass="1"/>
+      <body name="b" pos="0.5 0 0" gravcomp="0.5"><joint name="j2" axis="0 1 0"/>
+      <geom type="capsule" fromto="0 0 0 0.4 0 0" size="0.03" mass="0.7"/>
+      <site name="tip" pos="0.4 0 0"/></body></body></worldbody>
+      <actuator><motor joint="j1" gear="10"/><motor joint="j2" gear="5"/></actuator></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    cbf = CBFFilter(model, [Sphere((0.5, 0.0, -0.5), 0.1)], point="tip")
+    assert cbf.dynamics.actuators.has_bias
+    assert _check_derivative(model, cbf, rng) < 1e-6

@@ -209,3 +209,20 @@ def test_pd_controller_is_eq5_at_the_current_state() -> None:
     M = analytic.mass_matrix(q, 1.0, 1.0, 1.0, 1.0)
     tau = M @ (0.1 * (np.array([-np.pi / 2, 0.0]) - q) - 0.05 * qd)
     np.testing.assert_allclose(pd(data) * 100.0, tau, rtol=0, atol=1e-8)  # ctrl = τ / gear
+
+
+def test_explicit_bounds_may_leave_some_ctrl_unbounded() -> None:
+    cbf = CBFFilter(MODEL, [OBSTACLE], ctrl_bounds=([-1.0, -np.inf], [1.0, np.inf]))
+    assert cbf.bounds is not None and np.isinf(cbf.bounds[1][1])
+    data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.2]), np.array([1.0, -0.5]))
+    result = cbf.filter(data, np.array([-1.0, 3.0]))
+    assert result.feasible and result.active and abs(result.u[0]) <= 1.0
+
+
+def test_the_result_does_not_alias_the_nominal_action() -> None:
+    cbf = CBFFilter(MODEL, [OBSTACLE, Sphere((1.0, 0.5), 0.3)])
+    data = _at(MODEL, np.array([0.5, 0.3]), np.zeros(2))
+    u_hat = np.array([0.0, 0.0])
+    result = cbf.filter(data, u_hat)
+    u_hat[:] = 7.0
+    assert result.u is not u_hat and np.all(result.u != 7.0)

@@ -78,7 +78,8 @@ def test_without_torque_limits_a_nominal_pushing_in_never_gets_in(discretization
     # to the obstacle's centre (50 N/m, 20 N s/m), for 2 s.
     env = RecordingArmEnv(limited=False)
     wrapped = SafeActionWrapper(env, [OBSTACLE], discretization=discretization)
-    assert wrapped.cbf.bounds is None
+    assert wrapped.cbf.bounds is not None  # only the action space (±1000) bounds it
+    np.testing.assert_array_equal(wrapped.cbf.bounds[1], [1e3, 1e3])
     wrapped.reset(seed=0)
     monitor = mjcbf.safety.SafetyMonitor(env.model, [OBSTACLE], "end_effector")
     jac = np.zeros((3, 2))
@@ -198,3 +199,13 @@ def test_runs_inside_async_make_vec() -> None:
         envs.reset(seed=1)
     finally:
         envs.close()
+
+
+def test_filtered_actions_stay_in_a_narrower_action_space() -> None:
+    env = RecordingArmEnv()
+    env.action_space = spaces.Box(-0.3, 0.3, (2,), dtype=np.float64)  # narrower than ctrlrange
+    wrapped = SafeActionWrapper(env, [OBSTACLE])
+    wrapped.reset(seed=0)
+    for _ in range(50):
+        wrapped.step(np.array([-0.3, -0.3]))
+    assert all(np.all(np.abs(u) <= 0.3) for u in env.received)

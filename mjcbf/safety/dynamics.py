@@ -60,6 +60,14 @@ def resolve_point(model: mujoco.MjModel, point: str) -> tuple[str, int]:
 
 def check_affine_actuators(model: mujoco.MjModel) -> None:
     """Refuse actuators whose force is not affine in ctrl (activation, gain or force limits)."""
+    for j in range(model.njnt):
+        if model.jnt_actfrclimited[j]:
+            name = model.joint(j).name or f"#{j}"
+            raise UnsupportedModelError(
+                f"joint {name!r} limits the total actuator force on it (actuatorfrcrange); the "
+                "clamp makes the force non-affine in ctrl: remove actuatorfrcrange and limit "
+                "ctrl with ctrlrange instead"
+            )
     for i in range(model.nu):
         name = model.actuator(i).name or f"#{i}"
         dyn = mujoco.mjtDyn(model.actuator_dyntype[i]).name
@@ -121,7 +129,9 @@ class ActuatorMap:
         self.model = model
         self.gain = model.actuator_gainprm[:, 0].copy()
         self.bias = model.actuator_biasprm[:, :3].copy()
-        self.has_bias = bool(np.any(self.bias != 0.0))
+        # joints with actuatorgravcomp: MuJoCo adds qfrc_gravcomp to qfrc_actuator there
+        self.gravcomp = model.jnt_actgravcomp[model.dof_jntid].astype(np.float64)
+        self.has_bias = bool(np.any(self.bias != 0.0) or np.any(self.gravcomp))
         constant = _constant_moment(model)
         self.constant = constant is not None
         self._moment = constant if constant is not None else np.zeros((model.nu, model.nv))
@@ -135,14 +145,14 @@ class ActuatorMap:
         return self._B
 
     def c_act(self, data: mujoco.MjData) -> Array:
-        """Actuator bias forces mapped to joints, momentᵀ (b0 + b1 length + b2 velocity) [N m]."""
-        if not self.has_bias:
-            return np.zeros(self.model.nv)
+        """The part of qfrc_actuator that does not depend on ctrl [N m]: bias forces mapped to
+        joints, momentᵀ (b0 + b1 length + b2 velocity), plus ``qfrc_gravcomp`` on joints with
+        ``actuatorgravcomp`` (MuJoCo applies that compensation through the actuators)."""
         force = self.bias[:, 0] + self.bias[:, 1] * data.actuator_length
         force = force + self.bias[:, 2] * data.actuator_velocity
         if not self.constant:
             actuator_moment(self.model, data, self._moment)
-        return np.asarray(self._moment.T @ force, dtype=np.float64)
+        return np.asarray(self._moment.T @ force + self.gravcomp * data.qfrc_gravcomp)
 
 
 class PointDynamics:

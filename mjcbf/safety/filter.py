@@ -100,7 +100,13 @@ def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, A
         return lo.astype(np.float64), hi.astype(np.float64)
     lo = np.asarray(bounds[0], dtype=np.float64).reshape(-1)
     hi = np.asarray(bounds[1], dtype=np.float64).reshape(-1)
-    if lo.shape != (nu,) or hi.shape != (nu,) or np.any(lo > hi) or np.any(np.isnan(lo + hi)):
+    if (
+        lo.shape != (nu,)
+        or hi.shape != (nu,)
+        or np.any(lo > hi)
+        or np.any(np.isnan(lo))
+        or np.any(np.isnan(hi))
+    ):
         raise InvalidParameterError(
             f"ctrl_bounds must be two arrays of shape ({nu},) with lo <= hi, got {bounds!r}"
         )
@@ -220,7 +226,7 @@ class CBFFilter:
 
     def filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
         """The safe ctrl closest to ``u_nominal``; ``data`` must be current (``mj_forward``)."""
-        u_hat = np.asarray(u_nominal, dtype=np.float64)
+        u_hat = np.array(u_nominal, dtype=np.float64)  # a copy: results never alias the input
         if u_hat.shape != (self.nu,):
             raise InvalidActionError(
                 f"u_nominal must be {self.nu} finite numbers, got {np.asarray(u_nominal)!r}"
