@@ -26,7 +26,6 @@ from mjcbf.safety.dynamics import PointState
 from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
-_MIN_DISTANCE = 1e-12  # [m] below this the point sits at a sphere's centre; n is then arbitrary
 
 
 class BarrierRow(NamedTuple):
@@ -74,15 +73,6 @@ class Sphere:
         object.__setattr__(self, "center", tuple(center.tolist()))
         object.__setattr__(self, "radius", positive("Sphere radius", self.radius, "[m]"))
 
-    def surface(self, p: Sequence[float]) -> tuple[float, list[float]]:
-        """(V, n): distance V = d − δ_o [m] and outward unit normal n = (p − y_o)/d, d = ‖p − y_o‖
-        (n is arbitrary at the centre)."""
-        e = [pi - ci for pi, ci in zip(p, self.center, strict=False)]
-        d = math.sqrt(sum(ei * ei for ei in e))
-        if d < _MIN_DISTANCE:
-            return -self.radius, [1.0] + [0.0] * (len(e) - 1)
-        return d - self.radius, [ei / d for ei in e]
-
     def distance(self, p: Array) -> float:
         """V(p) = ‖p − y_o‖ − δ_o [m] (Sec. 3.1)."""
         return math.dist(p.tolist()[: len(self.center)], self.center) - self.radius
@@ -116,14 +106,9 @@ class HalfSpace:
         object.__setattr__(self, "normal", tuple((normal / norm).tolist()))
         object.__setattr__(self, "offset", float(self.offset))
 
-    def surface(self, p: Sequence[float]) -> tuple[float, list[float]]:
-        """(V, n): V = nᵀp − o [m] and the unit normal n."""
-        V = sum(ni * pi for ni, pi in zip(self.normal, p, strict=False)) - self.offset
-        return V, list(self.normal)
-
     def distance(self, p: Array) -> float:
         """V(p) = nᵀp − o [m]."""
-        return self.surface(p.tolist())[0]
+        return math.fsum(n * x for n, x in zip(self.normal, p.tolist(), strict=False)) - self.offset
 
     def row(self, s: PointState, tau_d: float) -> BarrierRow:
         """The row (L, a, h̃, V); no curvature term for a plane."""

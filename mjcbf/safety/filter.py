@@ -173,12 +173,12 @@ class CBFFilter:
             else None
         )
         m = len(self.obstacles)
-        self._closed_form = solver == "auto"
+        self._auto_solver = solver == "auto"
         self._full_solver: OsqpQP | None = None
         self._packed = pack_obstacles(self.obstacles)
         # γ of a linear α(h̃) = γ h̃ for the compiled paths (continuous rows, solver "auto"):
         # one row solved in the kernel, or several rows from the kernel; None: the general path
-        compiled = self._closed_form and discretization == "continuous" and not callable(alpha)
+        compiled = self._auto_solver and discretization == "continuous" and not callable(alpha)
         gain = float(alpha) if compiled else None  # type: ignore[arg-type]
         self._gain = gain if m == 1 else None
         self._rows_gain = gain if m > 1 else None
@@ -305,7 +305,7 @@ class CBFFilter:
         return self._solve_rows(qp, self._full_solver)
 
     def _solve_rows(self, qp: QP, solver: MultiRowSolver) -> Solution:
-        if self._closed_form and qp.b.size == 1:  # exact; returns û itself when it is safe
+        if self._auto_solver and qp.b.size == 1:  # exact; returns û itself when it is safe
             if qp.lo is None or qp.hi is None:
                 return project_halfspace(qp.u_nominal, qp.L[0], float(qp.b[0]))
             return project_halfspace_box(qp.u_nominal, qp.L[0], float(qp.b[0]), qp.lo, qp.hi)

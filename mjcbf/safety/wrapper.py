@@ -85,6 +85,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         self.monitor = SafetyMonitor(model, self.cbf.obstacles, point)
         self.last_result: FilterResult | None = None
         self._step_min_V = np.inf
+        self._watching = False  # True once V is measured after every physics step
         self._watch_physics_steps(base)
 
     def _watch_physics_steps(self, base: Any) -> None:
@@ -122,18 +123,21 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
 
     def action(self, action: Any) -> Array:
         """Filter ``action`` at the env's current state (clipped to the action space first)."""
+        return self._filter(self.check_action(action))
+
+    def _filter(self, nominal: Array) -> Array:
+        """Clip a checked action to the action space, bring ``data`` up to date, filter."""
         space = self.action_space
         assert isinstance(space, spaces.Box)
-        nominal = np.clip(self.check_action(action), space.low, space.high)
         mujoco.mj_forward(self.model, self.data)
-        self.last_result = self.cbf.filter(self.data, nominal)
+        self.last_result = self.cbf.filter(self.data, np.clip(nominal, space.low, space.high))
         return self.last_result.u
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         nominal = self.check_action(action)
         self._step_min_V = np.inf
-        obs, reward, terminated, truncated, info = self.env.step(self.action(nominal))
-        if not getattr(self, "_watching", False):
+        obs, reward, terminated, truncated, info = self.env.step(self._filter(nominal))
+        if not self._watching:
             self._step_min_V = self.monitor.distance(self.data)
         result = self.last_result
         assert result is not None
