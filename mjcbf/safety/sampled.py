@@ -83,7 +83,6 @@ class OnePeriodPrediction:
         self._hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
         self._packed = pack_obstacles(self.obstacles)
         self._zero = np.zeros(3)  # velocity placeholder: only V is read after inner steps
-        self._V_end = np.zeros(len(self.obstacles))
 
     def _simulate(self, u: Array) -> tuple[Array, Array]:
         """(h̃ at the period's end (m,), V after each physics step (N·m,)) from the state saved
@@ -93,14 +92,16 @@ class OnePeriodPrediction:
         s.ctrl[:] = u
         n_obs = packed.kinds.shape[0]
         h, V = np.zeros(n_obs), np.zeros(self.n_steps * n_obs)
+        last = self.n_steps - 1
         for j in range(self.n_steps):
             mujoco.mj_step(m, s)
             mujoco.mj_kinematics(m, s)
+            v = still  # only V is read after the inner steps
+            if j == last:  # h̃ needs ṗ = J q̇ at the period's end
+                mujoco.mj_comPos(m, s)
+                v = self.dynamics.jacobian(s) @ s.qvel
             out = V[j * n_obs : (j + 1) * n_obs]
-            kernels.headways(self.dynamics.position(s), still, *packed, self.tau_d, h, out)
-        mujoco.mj_comPos(m, s)
-        v = self.dynamics.jacobian(s) @ s.qvel
-        kernels.headways(self.dynamics.position(s), v, *packed, self.tau_d, h, self._V_end)
+            kernels.headways(self.dynamics.position(s), v, *packed, self.tau_d, h, out)
         return h, V
 
     def linearize(self, data: mujoco.MjData, u_ref: Array) -> Prediction:
