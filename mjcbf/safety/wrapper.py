@@ -123,26 +123,30 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
 
     def action(self, action: Any) -> Array:
         """Filter ``action`` at the env's current state (clipped to the action space first)."""
-        return self._filter(self.check_action(action))
+        return self.filter_action(action)
 
-    def _filter(self, nominal: Array) -> Array:
-        """Clip a checked action to the action space, bring ``data`` up to date, filter."""
+    def filter_action(self, action: Any) -> Array:
+        """Check ``action``, clip it to the action space, bring ``data`` up to date and filter it
+        at the current state; the result is kept as ``last_result``. Nothing is simulated."""
+        nominal = self.check_action(action)
         space = self.action_space
         assert isinstance(space, spaces.Box)
         mujoco.mj_forward(self.model, self.data)
         self.last_result = self.cbf.filter(self.data, np.clip(nominal, space.low, space.high))
         return self.last_result.u
 
-    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        nominal = self.check_action(action)
+    def start_step(self) -> None:
+        """Start measuring V for the env step about to be simulated (before ``env.step``)."""
         self._step_min_V = np.inf
-        obs, reward, terminated, truncated, info = self.env.step(self._filter(nominal))
+
+    def step_info(self, nominal_action: Array) -> dict[str, Any]:
+        """``{"cbf": ..., "cost": ...}`` of the env step just simulated (after ``env.step``)."""
         if not self._watching:
             self._step_min_V = self.monitor.distance(self.data)
         result = self.last_result
-        assert result is not None
-        info = dict(info)
-        info["cbf"] = {
+        if result is None:
+            raise RuntimeError("step_info() needs filter_action() first")
+        cbf = {
             "h": result.h,
             "V": result.V,
             "active": result.active,
@@ -150,10 +154,15 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             "feasible": result.feasible,
             "status": result.status,
             "slack": result.slack,
-            "nominal_action": nominal,
+            "nominal_action": nominal_action,
         }
-        info["cost"] = 1.0 if self._step_min_V < 0.0 else 0.0
-        return obs, reward, terminated, truncated, info
+        return {"cbf": cbf, "cost": 1.0 if self._step_min_V < 0.0 else 0.0}
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        nominal = self.check_action(action)
+        self.start_step()
+        obs, reward, terminated, truncated, info = self.env.step(self.filter_action(nominal))
+        return obs, reward, terminated, truncated, {**info, **self.step_info(nominal)}
 
 
 def _action_bounds(model: mujoco.MjModel, space: spaces.Box) -> Bounds:
