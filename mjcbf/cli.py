@@ -36,6 +36,13 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
         default="sampled",
         help="sampled: the CBF on MuJoCo's next state (default); continuous: the paper as printed",
     )
+    p.add_argument(
+        "--backup",
+        choices=("none", "brake"),
+        default="none",
+        help="the braking shield that keeps the filter feasible under torque limits "
+        "(default none: the paper's PD never nears the limits)",
+    )
     p.add_argument("--no-video", action="store_true", help="do not render video.mp4")
     p.add_argument("--no-plots", action="store_true", help="do not draw figures/*.png")
     p.add_argument("--width", type=int, default=640, help="video width [px] (even)")
@@ -79,6 +86,7 @@ def _config(args: argparse.Namespace, filtered: bool) -> RunConfig:
         time_headway=args.time_headway,
         alpha=args.alpha,
         discretization=args.discretization,
+        backup=args.backup,
     )
 
 

@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidActionError, InvalidParameterError
 from mjcbf.safety import kernels
+from mjcbf.safety.backup import BrakingShield, Certificate
 from mjcbf.safety.barriers import (
     BarrierRow,
     Obstacle,
@@ -41,6 +42,7 @@ Bounds = (
 )
 MultiRowSolver = DaqpQP | OsqpQP | QpsolversQP
 DISCRETIZATIONS = ("continuous", "sampled")
+BACKUPS = ("auto", "brake", "none")
 _RELINEARIZE = 1e-3  # [ctrl units] re-linearize the sampled-data rows when u moved further
 
 
@@ -57,6 +59,10 @@ class FilterResult(NamedTuple):
         status: "nominal" (û already safe), "filtered", or "infeasible".
         slack: max over rows of b − L u ≥ 0: how far the rows are missed [m/s].
         solver: The solver that produced u.
+        backup_weight: λ of the braking shield (0: the QP's answer, 1: the braking controller;
+            see ``mjcbf.safety.backup``). With the shield, ``feasible`` means u is certified
+            (the state it leads to can still be braked to rest safely) and ``status`` is
+            "backup" when λ > 0; ``slack`` > 0 still tells when the h̃ rows were missed.
     """
 
     u: Array
@@ -68,6 +74,7 @@ class FilterResult(NamedTuple):
     status: str
     slack: float
     solver: str
+    backup_weight: float = 0.0
 
 
 def _alpha_function(alpha: Alpha) -> Callable[[float], float]:
@@ -135,6 +142,10 @@ class CBFFilter:
             "sampled" (h̃(x_{k+1}(u)) ≥ h̃ − T α(h̃) on MuJoCo's own prediction of the next
             control period, see ``mjcbf.safety.sampled``).
         period_steps: Physics steps per control period T (the env's frame skip), for "sampled".
+        backup: "auto" (the braking shield of ``mjcbf.safety.backup`` when the discretization
+            is "sampled" and ctrl is bounded: the answer is moved towards a braking controller
+            whenever the state it leads to could not be braked to rest safely), "brake" (the
+            shield whenever "sampled"), or "none".
     """
 
     def __init__(
@@ -148,6 +159,7 @@ class CBFFilter:
         solver: str = "auto",
         discretization: str = "continuous",
         period_steps: int = 1,
+        backup: str = "auto",
     ) -> None:
         self.model = model
         self.obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
@@ -166,10 +178,34 @@ class CBFFilter:
                 f"period_steps must be an integer >= 1, got {period_steps!r}"
             )
         self.discretization = discretization
+        if backup not in BACKUPS:
+            raise InvalidParameterError(
+                f"backup must be one of {', '.join(BACKUPS)}, got {backup!r}"
+            )
+        if backup == "brake" and discretization != "sampled":
+            raise InvalidParameterError(
+                "backup='brake' needs discretization='sampled' (the shield simulates the held "
+                f"action over the control period), got discretization={discretization!r}"
+            )
         self.period = float(model.opt.timestep) * int(period_steps)  # T [s]
         self._prediction = (
             OnePeriodPrediction(model, self.dynamics, self.obstacles, tau_d, int(period_steps))
             if discretization == "sampled"
+            else None
+        )
+        use_shield = discretization == "sampled" and (
+            backup == "brake" or (backup == "auto" and self.bounds is not None)
+        )
+        unbounded = (np.full(self.nu, -np.inf), np.full(self.nu, np.inf))
+        self.shield = (
+            BrakingShield(
+                model,
+                self.dynamics,
+                self.obstacles,
+                self.bounds if self.bounds is not None else unbounded,
+                int(period_steps),
+            )
+            if use_shield
             else None
         )
         m = len(self.obstacles)
@@ -197,6 +233,18 @@ class CBFFilter:
     def reset(self) -> None:
         """Forget the previous answer (call at the start of an episode)."""
         self._last_u = None
+        if self.shield is not None:
+            self.shield.forget()
+
+    def certify(self, data: mujoco.MjData) -> Certificate:
+        """Whether the state of ``data`` is in the braking shield's certified set (its braking
+        rollout reaches rest with V ≥ ε at every physics step); ``data`` is not changed."""
+        if self.shield is None:
+            raise InvalidParameterError(
+                "certify() needs the braking shield: discretization='sampled' with bounded ctrl "
+                "(or backup='brake')"
+            )
+        return self.shield.certify(data)
 
     def rows(self, data: mujoco.MjData) -> list[BarrierRow]:
         """The barrier rows (L, a, h̃, V) at the current state (valid after ``mj_forward``)."""
@@ -248,7 +296,26 @@ class CBFFilter:
             qp, rows = self.build_qp(data, u_hat, solution.u)
             solution = self._solve(qp)
         self._last_u = solution.u if self._prediction is not None else None
-        return _result(u_hat, solution, min(r.h for r in rows), min(r.V for r in rows))
+        result = _result(u_hat, solution, min(r.h for r in rows), min(r.V for r in rows))
+        return result if self.shield is None else self._shielded(data, u_hat, result)
+
+    def _shielded(self, data: mujoco.MjData, u_hat: Array, result: FilterResult) -> FilterResult:
+        """The QP's answer through the braking shield (``mjcbf.safety.backup``)."""
+        assert self.shield is not None
+        shielded = self.shield.shield(data, result.u)
+        if shielded.backup_weight == 0.0:
+            # certified: safe even where the h̃ rows were missed (then slack > 0)
+            status = result.status if result.feasible else "filtered"
+            return result._replace(feasible=True, status=status)
+        correction = math.dist(shielded.u.tolist(), u_hat.tolist())
+        return result._replace(
+            u=shielded.u,
+            active=correction > 0.0,
+            correction=correction,
+            feasible=shielded.certified,
+            status="backup" if shielded.certified else "infeasible",
+            backup_weight=shielded.backup_weight,
+        )
 
     def _filter_one_row(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
         """The hot path: MuJoCo queries, then one compiled kernel for the row and projection."""

@@ -277,3 +277,14 @@ def clip_and_slack(x, L, b, lo, hi, u):
             gap -= L[r, i] * u[i]
         slack = max(slack, gap)
     return slack
+
+
+@njit(cache=True, nogil=True)
+def min_distance(p, kinds, geoms, dims, sizes):
+    """min over obstacles of V at p [m] (negative inside)."""
+    n = np.zeros(3)
+    best = np.inf
+    for i in range(kinds.shape[0]):
+        V, _ = _surface(p, kinds[i], geoms[i], dims[i], sizes[i], n)
+        best = min(best, V)
+    return best

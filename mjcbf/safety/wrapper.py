@@ -12,6 +12,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidActionError, UnsupportedModelError
+from mjcbf.safety.backup import Certificate
 from mjcbf.safety.barriers import Obstacle
 from mjcbf.safety.filter import Alpha, Bounds, CBFFilter, FilterResult, resolve_ctrl_bounds
 from mjcbf.safety.monitor import SafetyMonitor
@@ -36,6 +37,9 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         discretization: "sampled" (default: the condition on MuJoCo's prediction of the next
             control period, the env's ``frame_skip`` physics steps) or "continuous" (the paper's
             condition at the sample only, which lets h̃ drift between samples).
+        backup: "auto" (default: the braking shield whenever the ctrl is bounded, so that the
+            filter stays feasible under the ctrl range; see ``mjcbf.safety.backup``), "brake"
+            or "none"; as for :class:`CBFFilter`.
     """
 
     def __init__(
@@ -48,6 +52,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         ctrl_bounds: Bounds = "auto",
         solver: str = "auto",
         discretization: str = "sampled",
+        backup: str = "auto",
     ) -> None:
         if not isinstance(env.action_space, spaces.Box):
             raise TypeError(
@@ -81,6 +86,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             solver=solver,
             discretization=discretization,
             period_steps=int(getattr(base, "frame_skip", 1)),
+            backup=backup,
         )
         self.monitor = SafetyMonitor(model, self.cbf.obstacles, point)
         self.last_result: FilterResult | None = None
@@ -107,6 +113,12 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         self.cbf.reset()
         self.last_result = None
         return self.env.reset(**kwargs)
+
+    def certify(self) -> Certificate:
+        """Whether the env's current state is in the filter's certified set (its braking
+        rollout reaches rest safely, ``mjcbf.safety.backup``); nothing is changed."""
+        mujoco.mj_forward(self.model, self.data)
+        return self.cbf.certify(self.data)
 
     def check_action(self, action: Any) -> Array:
         """The action as float64 of the right shape and finite, else ``InvalidActionError``."""
@@ -154,6 +166,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             "feasible": result.feasible,
             "status": result.status,
             "slack": result.slack,
+            "backup_weight": result.backup_weight,
             "nominal_action": nominal_action,
         }
         return {"cbf": cbf, "cost": 1.0 if self._step_min_V < 0.0 else 0.0}

@@ -1,0 +1,271 @@
+"""Torque limits without losing feasibility: a braking backup controller and its certified set.
+
+Under ctrl bounds the time-headway CBF (Eq. 8) is not a valid CBF: a state can satisfy h̃ ≥ 0 and
+still be moving too fast for the bounded torques to stop the point before V = 0 (measured: the
+sampled-data filter under ±40 N m violates in 12.5 % of the violation benchmark's 1 ms episodes,
+always after steps where no ctrl in the box met the rows). The fix here is the backup-set idea of
+Gurriet et al. (2018) and Wabersich & Zeilinger (2018), on MuJoCo's own integrator:
+
+* The **braking controller** π_b brakes every joint at rate k while compensating every force that
+  is not ctrl (gravity, Coriolis, passive, applied): ``u_b = clip(B⁺ (−k M q̇ − c))``, held for
+  T_b = H T (H whole control periods, T_b ≈ ``BRAKE_HOLD`` s: a new braking ctrl every physics
+  step would cost more than the physics), with ``k = min(k_max, 1/(2 T_b))`` so that the held
+  action does not overshoot (k T_b ≤ 1/2).
+* A state x is **certified** when π_b, simulated from x with MuJoCo's ``mj_step`` exactly as the env
+  will run it, brings the arm to rest — ‖q̇‖∞ ≤ ``rest_speed`` with its holding ctrl strictly
+  inside the bounds — within ``horizon`` seconds, with V ≥ ε after *every* physics step on the way,
+  and V at rest ≥ the tip travel that the remaining speed can still give, 2 ‖J‖ ‖q̇‖ / k. At rest
+  π_b is unsaturated, so M q̈ = −k M q̇ and the remaining joint travel is ‖q̇‖/k (the factor 2
+  covers the zero-order hold and the change of M along the way).
+* **The shield**: a candidate ctrl u (the CBF-QP's answer) is applied only when the state it
+  reaches after one period, x_{k+1}(u), is certified and V ≥ ε after every physics step of that
+  period. Otherwise the answer is moved towards π_b(x_k), u(λ) = u + λ (u_b − u), with the
+  smallest λ found by bisection that passes, where u_b is the action of the braking plan that
+  certified x_k (π_b of the state where its current hold began). λ = 1 always passes from a
+  certified x_k: x_{k+1} is then the next state of x_k's own braking rollout, whose tail is a
+  braking rollout to rest (same simulator, same held actions). Hence certified states stay
+  certified, V ≥ ε at every physics step, and the constraint set is never empty (forward
+  invariance, exact up to the determinism of ``mj_step``).
+
+Assumptions (``docs/sampled_data.md``): the env steps MuJoCo with ``mj_step`` and the action as
+``ctrl`` held for ``period_steps`` physics steps (as Gymnasium's ``MujocoEnv`` does); no contact on
+the arm and no other agent moves the obstacles (the rollout sees the future only as the model
+predicts it); actuators affine in ctrl; the holding ctrl must fit the bounds (an arm that gravity
+overpowers cannot be certified anywhere, and the filter says so: ``feasible=False``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from mjcbf.safety import kernels
+from mjcbf.safety.barriers import Obstacle, pack_obstacles
+from mjcbf.safety.dynamics import PointDynamics
+from mjcbf.validate import positive
+
+Array = NDArray[np.float64]
+MARGIN = 1e-9  # ε [m]: V after every physics step must stay at least this far out
+HOLD_FRACTION = 0.9  # at rest the holding ctrl must lie within this fraction of the bounds
+BRAKE_HOLD = 0.01  # [s] T_b: the braking ctrl is recomputed every ceil(T_b / T) control periods
+BISECTION_STEPS = 2  # λ found to 1/4 of the way to π_b (each step costs one braking rollout)
+SETTLE_TRAVEL = 0.05  # [rad or m] the braking has settled once 2‖q̇‖/k is below this
+
+
+class Certificate(NamedTuple):
+    """The braking rollout from one state.
+
+    Attributes:
+        certified: True when the rollout reached rest safely (see the module docstring).
+        min_V: min over the rollout's physics steps of V [m].
+        stop_time: Time the rollout took to settle, or how far it got [s].
+        reason: "rest" when certified, else "violation", "horizon" or "hold" (at rest but the
+            holding ctrl saturates).
+    """
+
+    certified: bool
+    min_V: float
+    stop_time: float
+    reason: str
+
+
+class ShieldResult(NamedTuple):
+    """What the shield did with a candidate ctrl.
+
+    Attributes:
+        u: The applied ctrl [ctrl units]. Shape (nu,).
+        backup_weight: λ: 0 = the candidate itself, 1 = the braking plan's ctrl.
+        certified: True when u leads to a certified state with V ≥ ε on the way.
+        rollouts: Braking rollouts simulated for this answer.
+    """
+
+    u: Array
+    backup_weight: float
+    certified: bool
+    rollouts: int
+
+
+class BrakingShield:
+    """Certify states by a braking rollout and shield a candidate ctrl with it.
+
+    Args:
+        model: The MuJoCo model (its integrator and timestep are the ones simulated).
+        dynamics: The point kept out of the obstacles.
+        obstacles: The keep-out regions.
+        bounds: Ctrl bounds (lo, hi) [ctrl units] (±inf where unbounded).
+        period_steps: Physics steps per control period N (the env's frame skip).
+        horizon: Longest braking rollout [s].
+        rest_speed: ‖q̇‖∞ below which the arm counts as at rest [rad/s or m/s].
+        max_rate: k_max, the largest braking rate [1/s].
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        dynamics: PointDynamics,
+        obstacles: Sequence[Obstacle],
+        bounds: tuple[Array, Array],
+        period_steps: int,
+        horizon: float = 3.0,
+        rest_speed: float = 1e-3,
+        max_rate: float = 100.0,
+    ) -> None:
+        self.model, self.dynamics = model, dynamics
+        self.lo, self.hi = (np.asarray(b, dtype=np.float64).copy() for b in bounds)
+        self.n_steps = int(period_steps)
+        self.period = float(model.opt.timestep) * self.n_steps  # T [s]
+        self.hold_periods = max(1, round(BRAKE_HOLD / self.period))  # H
+        hold = self.hold_periods * self.period  # T_b [s]
+        self.rate = min(positive("max_rate", max_rate, "[1/s]"), 0.5 / hold)  # k [1/s]
+        self.horizon = positive("horizon", horizon, "[s]")
+        self.rest_speed = positive("rest_speed", rest_speed, "[rad/s]")
+        self._max_holds = max(1, int(np.ceil(self.horizon / hold)))
+        self._packed = pack_obstacles(obstacles)
+        self._scratch = mujoco.MjData(model)
+        self._spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+        size = mujoco.mj_stateSize(model, self._spec)
+        self._start, self._next = np.zeros(size), np.zeros(size)
+        self._certified_next = np.full(size, np.nan)  # x_{k+1} of the last certified answer
+        self._held = np.zeros(model.nu)  # the braking plan's ctrl in its current hold
+        self._phase = 0  # control periods of the current hold done (0: a new hold starts)
+        span = np.where(np.isfinite(self.hi - self.lo), self.hi - self.lo, 0.0)
+        self._hold_lo = self.lo + (1.0 - HOLD_FRACTION) * span / 2.0
+        self._hold_hi = self.hi - (1.0 - HOLD_FRACTION) * span / 2.0
+        self._Mqd = np.zeros(model.nv)
+        self._B_pinv: Array | None = None
+
+    # -- the braking controller -------------------------------------------------------------
+    def braking_ctrl(self, data: mujoco.MjData) -> tuple[Array, Array]:
+        """(u_b clipped to the bounds, u_b unclipped) = B⁺(−k M q̇ − c) at the current state
+        [ctrl units]; ``data`` must be current (``mj_forward``)."""
+        m, dyn = self.model, self.dynamics
+        mujoco.mj_mulM(m, data, self._Mqd, data.qvel)
+        c = data.qfrc_smooth - data.qfrc_actuator
+        if dyn.actuators.has_bias:
+            c = c + dyn.actuators.c_act(data)
+        if self._B_pinv is None or not dyn.actuators.constant:
+            self._B_pinv = np.asarray(np.linalg.pinv(dyn.actuators.B(data)), dtype=np.float64)
+        raw = self._B_pinv @ (-self.rate * self._Mqd - c)
+        return np.minimum(np.maximum(raw, self.lo), self.hi), raw
+
+    # -- certification ------------------------------------------------------------------------
+    def certify(self, data: mujoco.MjData) -> Certificate:
+        """Whether the state of ``data`` is certified (the module docstring); ``data`` is not
+        changed."""
+        mujoco.mj_getState(self.model, data, self._start, self._spec)
+        return self._rollout_from(self._start)
+
+    def _rollout_from(self, state: Array) -> Certificate:
+        """The braking rollout from a saved integration state (a new hold starts there), on the
+        scratch data."""
+        m, s, dyn, packed = self.model, self._scratch, self.dynamics, self._packed
+        mujoco.mj_setState(m, s, state, self._spec)
+        mujoco.mj_forward(m, s)
+        min_V = kernels.min_distance(dyn.position(s), *packed)
+        if min_V < MARGIN:
+            return Certificate(False, min_V, 0.0, "violation")
+        n_hold = self.hold_periods * self.n_steps
+        for hold in range(self._max_holds):
+            u, raw = self.braking_ctrl(s)
+            rest = self._at_rest(s, raw)
+            t = hold * n_hold * float(m.opt.timestep)
+            if rest is not None:
+                return rest._replace(min_V=min(min_V, rest.min_V), stop_time=t)
+            s.ctrl[:] = u
+            for _ in range(n_hold):
+                mujoco.mj_step(m, s)
+                mujoco.mj_kinematics(m, s)
+                V = kernels.min_distance(dyn.position(s), *packed)
+                min_V = min(min_V, V)
+                if V < MARGIN:
+                    return Certificate(False, min_V, t, "violation")
+            mujoco.mj_forward(m, s)
+        return Certificate(False, min_V, self.horizon, "horizon")
+
+    def _at_rest(self, s: mujoco.MjData, raw: Array) -> Certificate | None:
+        """A Certificate when the braking has settled — π_b unsaturated (within
+        ``HOLD_FRACTION`` of the bounds) and the remaining joint travel 2‖q̇‖/k below
+        ``SETTLE_TRAVEL`` — else None (keep braking). Settled, M q̈ = −k M q̇: what is left of the
+        motion moves the point at most 2 ‖J‖ ‖q̇‖ / k, which V must cover. At rest
+        (‖q̇‖∞ ≤ ``rest_speed``) a saturated hold or too small a V ends the rollout uncertified."""
+        speed = math.sqrt(float(s.qvel @ s.qvel))
+        if 2.0 * speed > SETTLE_TRAVEL * self.rate:
+            return None
+        at_rest = float(np.max(np.abs(s.qvel))) <= self.rest_speed
+        if np.any(raw < self._hold_lo) or np.any(raw > self._hold_hi):
+            return Certificate(False, np.inf, 0.0, "hold") if at_rest else None
+        J = self.dynamics.jacobian(s)
+        travel = 2.0 * float(np.linalg.norm(J, 2)) * speed / self.rate
+        V = kernels.min_distance(self.dynamics.position(s), *self._packed)
+        if V < travel + MARGIN:
+            return Certificate(False, V, 0.0, "violation") if at_rest else None
+        return Certificate(True, V, 0.0, "rest")
+
+    def _period(self, u: Array) -> bool:
+        """One period from the saved start state with u held, its end state into ``_next``;
+        True when V ≥ ε after every physics step of it."""
+        m, s, dyn, packed = self.model, self._scratch, self.dynamics, self._packed
+        mujoco.mj_setState(m, s, self._start, self._spec)
+        s.ctrl[:] = u
+        safe = True
+        for _ in range(self.n_steps):
+            mujoco.mj_step(m, s)
+            mujoco.mj_kinematics(m, s)
+            safe = safe and kernels.min_distance(dyn.position(s), *packed) >= MARGIN
+        mujoco.mj_getState(m, s, self._next, self._spec)
+        return safe
+
+    def _next_is_certified(self, u: Array) -> bool:
+        """u keeps V ≥ ε over the period and x_{k+1}(u) is certified."""
+        return self._period(u) and self._rollout_from(self._next).certified
+
+    # -- the shield ---------------------------------------------------------------------------
+    def shield(self, data: mujoco.MjData, u: Array) -> ShieldResult:
+        """The candidate ``u`` if it keeps the state certified, else u moved towards the braking
+        plan by the smallest λ found that does; ``data`` must be current (``mj_forward``)."""
+        mujoco.mj_getState(self.model, data, self._start, self._spec)
+        # on the plan of the last answer (else the env was reset or moved: certify anew)
+        known = bool(np.array_equal(self._start, self._certified_next))
+        rollouts = 1
+        if self._next_is_certified(u):
+            return self._accept(u, 0.0, rollouts, phase=0)
+        if not known or self._phase == 0:  # a new hold of the plan starts here
+            self._held[:] = self.braking_ctrl(data)[0]
+        if not known:
+            rollouts += 1
+            if not self._rollout_from(self._start).certified:
+                self._certified_next[:] = np.nan
+                u_b = self._held.copy()
+                return ShieldResult(u=u_b, backup_weight=1.0, certified=False, rollouts=rollouts)
+            self._phase = 0
+        u_b = self._held.copy()
+        lo_w, hi_w = 0.0, 1.0  # λ = lo_w fails, λ = hi_w passes
+        for _ in range(BISECTION_STEPS):
+            mid = 0.5 * (lo_w + hi_w)
+            rollouts += 1
+            if self._next_is_certified(u + mid * (u_b - u)):
+                hi_w = mid
+            else:
+                lo_w = mid
+        if hi_w == 1.0:  # on the plan: one period further into its hold
+            self._period(u_b)
+            return self._accept(u_b, 1.0, rollouts, phase=(self._phase + 1) % self.hold_periods)
+        chosen = u + hi_w * (u_b - u)
+        self._period(chosen)  # leave x_{k+1}(chosen) in _next (the last check may differ)
+        return self._accept(chosen, hi_w, rollouts, phase=0)
+
+    def forget(self) -> None:
+        """Forget the braking plan (a new episode: the start is certified anew)."""
+        self._certified_next[:] = np.nan
+        self._phase = 0
+
+    def _accept(self, u: Array, weight: float, rollouts: int, phase: int) -> ShieldResult:
+        """Keep x_{k+1}(u) (left in ``_next``) and the plan's phase there."""
+        self._certified_next[:] = self._next
+        self._phase = phase
+        return ShieldResult(u=u, backup_weight=weight, certified=True, rollouts=rollouts)
