@@ -25,7 +25,7 @@ import argparse
 import math
 import sys
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -305,18 +305,22 @@ def tasks_of(episodes: Sequence[Episode], configs: Sequence[Configuration]) -> l
     return sorted(tasks, key=lambda t: -_relative_cost(t[1]))
 
 
-def run_local(tasks: Sequence[Any], workers: int) -> Iterator[dict[str, Any]]:
-    """Run the tasks in a pool of ``workers`` processes (in this process when 1)."""
+def run_local(
+    tasks: Sequence[Any], workers: int, fn: Callable[[Any], Any] = _task
+) -> Iterator[Any]:
+    """Run ``fn`` on the tasks in a pool of ``workers`` processes (in this process when 1)."""
     if workers == 1:
-        yield from map(_task, tasks)
+        yield from map(fn, tasks)
         return
     import multiprocessing
 
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap_unordered(_task, tasks, chunksize=1)
+        yield from pool.imap_unordered(fn, tasks, chunksize=1)
 
 
-def run_ray(tasks: Sequence[Any], address: str | None, workers: int) -> Iterator[dict[str, Any]]:
+def run_ray(
+    tasks: Sequence[Any], address: str | None, workers: int, fn: Callable[[Any], Any] = _task
+) -> Iterator[Any]:
     """Run the tasks as Ray tasks (one CPU each): on the cluster at ``address``, else on a local
     Ray instance with ``workers`` CPUs. Every node needs mjcbf (``pip install "mjcbf[ray]"``)."""
     try:
@@ -338,7 +342,7 @@ def run_ray(tasks: Sequence[Any], address: str | None, workers: int) -> Iterator
             ray.init(address=address, **options)
         else:
             ray.init(num_cpus=workers, **options)
-    remote = ray.remote(num_cpus=1)(_task)
+    remote = ray.remote(num_cpus=1)(fn)
     try:
         pending = [remote.remote(task) for task in tasks]
         while pending:
@@ -479,6 +483,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=Path("benchmarks/results/violations"),
         help="output folder (default benchmarks/results/violations)",
     )
+    parser.add_argument(
+        "--suite",
+        choices=("random-starts", "certified"),
+        default="random-starts",
+        help="random-starts (default): the filters from random safe starts, 1 ms physics, "
+        "torque-limited and not; certified: starts in the braking shield's certified set, the "
+        "arm at ±40 N m and Reacher-v5 (mjcbf.bench.certified; --filters is ignored there)",
+    )
+    parser.add_argument(
+        "--envs",
+        nargs="+",
+        choices=("arm", "reacher"),
+        default=["arm", "reacher"],
+        help="--suite certified: the envs (default both)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
     size = parser.add_mutually_exclusive_group()
     size.add_argument(
@@ -528,14 +547,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar, no table")
 
 
-def _size(args: argparse.Namespace) -> tuple[int, float]:
-    """(episodes, duration [s]) from the options, validated."""
-    episodes = DEFAULT_EPISODES
-    duration = DURATION
+def size_of(
+    args: argparse.Namespace,
+    default: tuple[int, float] = (DEFAULT_EPISODES, DURATION),
+    quick: tuple[int, float] = (QUICK_EPISODES, QUICK_DURATION),
+    full: tuple[int, float] = (FULL_EPISODES, DURATION),
+) -> tuple[int, float]:
+    """(episodes, duration [s]) from the options and a suite's sizes, validated."""
+    episodes, duration = default
     if args.quick:
-        episodes, duration = QUICK_EPISODES, QUICK_DURATION
+        episodes, duration = quick
     elif args.full:
-        episodes = FULL_EPISODES
+        episodes, duration = full
     episodes = episodes if args.episodes is None else args.episodes
     duration = duration if args.duration is None else args.duration
     if episodes < 1:
@@ -558,7 +581,11 @@ def run(args: argparse.Namespace) -> int:
     """``mjcbf bench violations``: run the sweep, write results.json, results.md and plots."""
     from mjcbf.bench import report
 
-    n_episodes, duration = _size(args)
+    if args.suite == "certified":
+        from mjcbf.bench import certified
+
+        return certified.run(args)
+    n_episodes, duration = size_of(args)
     episodes = sample_episodes(args.seed, n_episodes, duration)
     configs = configurations(args.periods, args.filters)
     machine = report.machine_info()

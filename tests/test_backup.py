@@ -1,0 +1,189 @@
+"""The braking shield (mjcbf.safety.backup): certified set, forward invariance, no violation under
+torque limits from certified states, on our arm at 20 ms and on Reacher-v5."""
+
+# ruff: noqa: I001
+from __future__ import annotations
+
+import math
+
+import mjcbf  # noqa: F401
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+
+from mjcbf import SafeActionWrapper, Sphere
+from mjcbf.bench import certified
+from mjcbf.envs.two_link_arm import TwoLinkArmEnv
+from mjcbf.errors import InvalidParameterError
+from mjcbf.safety.backup import MARGIN
+from mjcbf.safety.filter import CBFFilter
+
+OBSTACLE = Sphere((0.0, -2.0), 0.2)
+
+
+def start_model_dt(env_name: str) -> float:
+    """The physics timestep of a benchmark env [s]: 1 ms for the arm, 10 ms for Reacher-v5."""
+    return 0.01 if env_name == "reacher" else 0.001
+
+
+def _arm(gear: float = 40.0, gravity: float = 0.0, frame_skip: int = 20) -> TwoLinkArmEnv:
+    env = TwoLinkArmEnv(gear=gear, gravity=gravity, frame_skip=frame_skip)
+    env.reset(seed=0)
+    return env
+
+
+def _wrap(env: TwoLinkArmEnv, backup: str = "brake") -> SafeActionWrapper:
+    return SafeActionWrapper(env, OBSTACLE, backup=backup)
+
+
+@pytest.mark.parametrize(
+    ("env_name", "period_ms"), [("arm", 20), ("arm", 5), ("reacher", 20)], ids=str
+)
+def test_adversarial_episodes_from_certified_starts_never_enter(
+    env_name: str, period_ms: int
+) -> None:
+    """Full episodes (1 s, random and adversarial at full ctrl) from certified starts: V ≥ 0 at
+    every physics step (recomputed from qpos), no infeasible step."""
+    case = certified.Case(env_name, period_ms)
+    for index in range(4):  # 2 random, 2 adversarial
+        start = certified.draw_start(case, seed=7, index=index, duration=1.0)
+        run = certified.run_episode(start, "sampled+limits", duration=1.0)
+        assert run["physics_steps"] == round(1.0 / float(start_model_dt(env_name)))
+        assert run["violation_steps"] == 0, run
+        assert run["min_V_m"] >= 0.0
+        assert run["infeasible_steps"] == 0, run
+
+
+def test_without_the_shield_the_same_episode_enters() -> None:
+    """The episode the quick benchmark found: the sampled-data filter without the shield enters
+    (the QP runs out of torque), with the shield it stays out."""
+    case = certified.Case("arm", 20)
+    found = None
+    for index in range(12):
+        start = certified.draw_start(case, seed=0, index=index, duration=1.0)
+        if certified.run_episode(start, "sampled", duration=1.0)["violation_steps"] > 0:
+            found = start
+            break
+    assert found is not None, "no episode where the unshielded filter violates"
+    shielded = certified.run_episode(found, "sampled+limits", duration=1.0)
+    assert shielded["violation_steps"] == 0 and shielded["infeasible_steps"] == 0
+
+
+def test_certified_states_stay_certified_along_the_closed_loop() -> None:
+    """Forward invariance, sampled: after every shielded env step the state is certified again
+    (an adversarial episode of the benchmark in which the shield acts)."""
+    start = certified.draw_start(certified.Case("arm", 20), seed=0, index=1, duration=1.0)
+    assert start.policy == "adversarial"
+    env = certified.make_env(start.case, start.gravity)
+    wrapper = SafeActionWrapper(env, start.spheres(), backup="brake")
+    wrapper.reset(seed=1)
+    env.set_state(np.array(start.qpos), np.array(start.qvel))
+    assert wrapper.certify().certified
+    policy = certified.nominal_policy(start, env, "end_effector")
+    backups = 0
+    for k in range(50):
+        mujoco.mj_forward(env.model, env.data)
+        _, _, _, _, info = wrapper.step(policy(0.02 * k, env.data))
+        assert info["cbf"]["feasible"] and info["cost"] == 0.0
+        backups += info["cbf"]["backup_weight"] > 0.0
+        assert wrapper.certify().certified
+    assert backups > 0  # the shield did act on this run
+
+
+def test_braking_from_a_settled_certificate_never_reaches_the_obstacle() -> None:
+    """What the certificate promises after its rollout ends (settled): keep braking 3 s more,
+    V stays ≥ 0 and the tip moves no further than the bound 2‖J‖‖q̇‖/k."""
+    env = _arm(gravity=9.81)
+    wrapper = _wrap(env)
+    shield = wrapper.cbf.shield
+    assert shield is not None
+    env.set_state(np.array([-1.0, 0.8]), np.array([2.0, -1.0]))
+    assert wrapper.certify().certified
+    data = env.data
+    settled = None
+    site = env.model.site("end_effector").id
+    for _ in range(400):
+        mujoco.mj_forward(env.model, data)
+        u, raw = shield.braking_ctrl(data)
+        speed = float(np.linalg.norm(data.qvel))
+        if settled is None and 2.0 * speed <= 0.05 * shield.rate and np.all(np.abs(raw) < 0.9):
+            jac = np.zeros((3, 2))
+            mujoco.mj_jacSite(env.model, data, jac, None, site)
+            bound = 2.0 * np.linalg.norm(jac, 2) * speed / shield.rate
+            settled = (data.site_xpos[site, :2].copy(), bound)
+        data.ctrl[:] = u
+        for _ in range(env.frame_skip):
+            mujoco.mj_step(env.model, data)
+            assert wrapper.monitor.distance(data) >= 0.0
+        if settled is not None:
+            assert np.linalg.norm(data.site_xpos[site, :2] - settled[0]) <= settled[1]
+    assert settled is not None
+    assert np.max(np.abs(data.qvel)) < 1e-3
+
+
+def test_the_certificate_says_why_a_state_is_not_certified() -> None:
+    env = _arm()
+    wrapper = _wrap(env)
+    # the tip at 1 cm from the surface, moving at it at 2 m/s: no ±40 N m stops that in time
+    q = np.array([-math.pi / 2 + 0.105, 0.0])
+    env.set_state(q, np.array([-1.0, 0.0]))
+    cert = wrapper.certify()
+    assert not cert.certified and cert.reason == "violation" and cert.min_V < MARGIN
+    env.set_state(np.array([math.pi / 2, 0.0]), np.zeros(2))  # far away, at rest
+    cert = wrapper.certify()
+    assert cert.certified and cert.reason == "rest" and cert.stop_time == 0.0
+    weak = _arm(gear=10.0, gravity=9.81)  # gravity needs 29 N m at the shoulder: cannot hold
+    weak.set_state(np.array([0.0, 0.0]), np.zeros(2))
+    cert = _wrap(weak).certify()
+    assert not cert.certified and cert.reason == "hold"
+
+
+def test_from_an_uncertified_state_the_filter_says_so_and_brakes() -> None:
+    env = _arm()
+    wrapper = _wrap(env)
+    env.set_state(np.array([-math.pi / 2 + 0.105, 0.0]), np.array([-1.0, 0.0]))
+    u = wrapper.action(np.array([-1.0, 0.0]))
+    result = wrapper.last_result
+    assert result is not None and not result.feasible and result.status == "infeasible"
+    assert np.all(np.isfinite(u)) and result.backup_weight == 1.0
+    assert u[0] > 0.0  # braking: against q̇₁ < 0
+
+
+def test_far_from_the_obstacle_the_nominal_passes_unchanged() -> None:
+    env = _arm()
+    wrapper = _wrap(env)
+    env.set_state(np.array([math.pi / 2, 0.0]), np.zeros(2))
+    nominal = np.array([0.1, -0.05])
+    u = wrapper.action(nominal)
+    assert wrapper.last_result is not None and wrapper.last_result.status == "nominal"
+    np.testing.assert_array_equal(u, nominal)
+
+
+def test_the_wrapper_shields_by_default_only_under_ctrl_bounds() -> None:
+    env = _arm()
+    assert SafeActionWrapper(env, OBSTACLE).cbf.shield is not None
+    assert SafeActionWrapper(env, OBSTACLE, backup="none").cbf.shield is None
+    unbounded = CBFFilter(env.model, OBSTACLE, ctrl_bounds=None, discretization="sampled")
+    assert unbounded.shield is None
+
+
+def test_bad_backup_options_are_refused() -> None:
+    env = _arm()
+    with pytest.raises(InvalidParameterError, match="backup must be one of auto, brake, none"):
+        CBFFilter(env.model, OBSTACLE, discretization="sampled", backup="yes")
+    with pytest.raises(InvalidParameterError, match="needs discretization='sampled'"):
+        CBFFilter(env.model, OBSTACLE, backup="brake")
+    with pytest.raises(InvalidParameterError, match="certify\\(\\) needs the braking shield"):
+        CBFFilter(env.model, OBSTACLE).certify(env.data)
+
+
+def test_reacher_wrapper_certifies_and_steps() -> None:
+    env = gym.make("Reacher-v5")
+    wrapper = SafeActionWrapper(env, Sphere((0.0, 0.15), 0.04), point="fingertip")
+    wrapper.reset(seed=3)
+    assert wrapper.cbf.shield is not None
+    assert wrapper.certify().certified
+    for _ in range(10):
+        _, _, _, _, info = wrapper.step(np.array([1.0, -1.0]))
+        assert info["cbf"]["feasible"] and info["cost"] == 0.0
