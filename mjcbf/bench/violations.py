@@ -10,7 +10,8 @@ Configurations (rows), each at every control period of ``--periods`` (1, 5, 10, 
 - ``none``: no filter (the nominal torque stays within ±τ_nom, so the limit does not matter);
 - ``continuous``: the paper's CBF as built, ``SafeActionWrapper(discretization="continuous")``:
   dh̃/dt + α(h̃) ≥ 0 at the sample (Eq. 15), α(h̃) = h̃ [1/s], τ_d = 1.8 s;
-- ``sampled``: the project's default sampled-data CBF (``discretization="sampled"``);
+- ``sampled``: the sampled-data CBF (``discretization="sampled"``) without the braking shield
+  (``backup="none"``; the shield and its certified starts are ``--suite certified``);
 - each filter ``torque-limited`` (actuators saturate at ±τ_nom = 40 N m, the nominal policies'
   range, and the QP has those bounds) or ``unlimited`` (actuators saturate at ±800 N m, 20 x
   the nominal's range; ``saturated_steps`` in results.json counts the control steps at it).
@@ -162,7 +163,12 @@ def simulate(episode: Episode, config: Configuration) -> Trace:
     wrapper = None
     if config.filter != "none":
         wrapper = SafeActionWrapper(
-            env, obstacles, time_headway=TIME_HEADWAY, alpha=ALPHA, discretization=config.filter
+            env,
+            obstacles,
+            time_headway=TIME_HEADWAY,
+            alpha=ALPHA,
+            discretization=config.filter,
+            backup="none",
         )
         wrapper.reset(seed=episode.index)
     else:
