@@ -5,6 +5,7 @@ torque limits from certified states, on our arm at 20 ms and on Reacher-v5."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import mjcbf  # noqa: F401
 import gymnasium as gym
@@ -18,6 +19,8 @@ from mjcbf.envs.two_link_arm import TwoLinkArmEnv
 from mjcbf.errors import InvalidParameterError
 from mjcbf.safety.backup import MARGIN
 from mjcbf.safety.filter import CBFFilter
+from mjcbf.safety.monitor import SafetyMonitor
+from conftest import CHAIN_XML
 
 OBSTACLE = Sphere((0.0, -2.0), 0.2)
 
@@ -187,3 +190,77 @@ def test_reacher_wrapper_certifies_and_steps() -> None:
     for _ in range(10):
         _, _, _, _, info = wrapper.step(np.array([1.0, -1.0]))
         assert info["cbf"]["feasible"] and info["cost"] == 0.0
+
+
+LIMITED_CHAIN_XML = CHAIN_XML.replace(
+    '<joint name="j2" type="hinge" axis="0 1 0"/>',
+    '<joint name="j2" type="hinge" axis="0 1 0" range="-1.5 1.5"/>',
+).replace(
+    """    <motor name="m1" joint="j1" gear="20"/>
+    <motor name="m2" joint="j2" gear="30"/>
+    <position name="p3" joint="j3" kp="15" kv="1"/>""",
+    """    <motor name="m1" joint="j1" gear="20" ctrlrange="-1 1"/>
+    <motor name="m2" joint="j2" gear="30" ctrlrange="-1 1"/>
+    <position name="p3" joint="j3" kp="15" kv="1" ctrlrange="-2 2"/>""",
+)
+
+
+@pytest.mark.parametrize("point", ["tip", "c"])
+def test_a_3_link_spatial_chain_stays_out_of_a_3d_sphere(point: str) -> None:
+    """Any arm: 3 joints, damping, armature, a joint limit, gravity, a position actuator, ctrl
+    bounds, 10 ms control at 1 ms RK4; a 3-D sphere; the point as a site or a body. An adversary
+    pushes the point at the sphere's centre at full ctrl for 2 s: V ≥ 0 at every physics step."""
+    model = mujoco.MjModel.from_xml_string(LIMITED_CHAIN_XML)
+    assert model.jnt_limited[1] and model.dof_damping[0] > 0 and model.dof_armature[0] > 0
+    data = mujoco.MjData(model)
+    sphere = Sphere((0.62, 0.64, 0.56), 0.1)  # near where q = (0.8, -0.3, 0.6) puts the points
+    cbf = CBFFilter(
+        model, sphere, point=point, time_headway=0.3, discretization="sampled", period_steps=10
+    )
+    assert cbf.shield is not None  # "auto": ctrl is bounded
+    monitor = SafetyMonitor(model, sphere, point)
+    rng = np.random.default_rng(4)
+    for _ in range(200):  # a certified start
+        data.qpos[:] = rng.uniform(-1.2, 1.2, 3)
+        data.qvel[:] = rng.uniform(-1.0, 1.0, 3)
+        mujoco.mj_forward(model, data)
+        if cbf.certify(data).certified:
+            break
+    assert cbf.certify(data).certified
+    dyn = cbf.dynamics
+    min_V, active = np.inf, 0
+    for _ in range(200):
+        mujoco.mj_forward(model, data)
+        n = np.asarray(sphere.center) - dyn.position(data)
+        g = dyn.actuators.B(data).T @ (dyn.jacobian(data).T @ n)
+        u_hat = np.clip(g / np.max(np.abs(g)) * np.array([1.0, 1.0, 2.0]), -2.0, 2.0)
+        result = cbf.filter(data, u_hat)
+        assert result.feasible and np.all(np.isfinite(result.u))
+        active += result.active
+        data.ctrl[:] = result.u
+        for _ in range(10):
+            mujoco.mj_step(model, data)
+            min_V = min(min_V, monitor.distance(data))
+    assert min_V >= 0.0
+    assert min_V < 0.1 and active > 50  # the adversary pushed it close; the filter held it
+
+
+def test_certified_suite_writes_rows_with_the_documented_keys(tmp_path: Any) -> None:
+    import json
+
+    from mjcbf.cli import main
+
+    out = tmp_path / "certified"
+    argv = ["bench", "violations", "--suite", "certified", "--quick", "--quiet", "--no-plots"]
+    assert main([*argv, "--envs", "reacher", "arm", "--periods", "20", "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["schema"] == certified.SCHEMA
+    rows = {(r["case"], r["filter"]): r for r in results["rows"]}
+    assert set(rows) == {(c, f) for c in ("arm/20ms", "reacher/20ms") for f in certified.FILTERS}
+    for case in ("arm/20ms", "reacher/20ms"):
+        shielded = rows[(case, "sampled+limits")]
+        assert shielded["episodes"] == 4 and shielded["violation_steps"] == 0
+        assert shielded["infeasible_steps"] == 0 and 0.0 < shielded["start_acceptance"] <= 1.0
+        assert shielded["filter_over_env_step"] > 0.0
+        assert rows[(case, "none")]["intervention_rate"] is None
+    assert "sampled-data + limits" in (out / "results.md").read_text()
