@@ -25,6 +25,7 @@ REQUIRED_CASES = {
     "filter_P2_sampled",
     "env_step_raw",
     "env_step_wrapped",
+    "env_step_wrapped_shield",
     "env_step_wrapped_continuous",
 }
 

@@ -750,7 +750,7 @@ class EnvStepCase:
     filter is inactive on the approach and active while it holds the tip on the boundary.
     """
 
-    def __init__(self, wrapper: str | None) -> None:
+    def __init__(self, wrapper: str | None, backup: str = "none") -> None:
         import gymnasium as gym
 
         import mjcbf
@@ -764,6 +764,7 @@ class EnvStepCase:
                 time_headway=TAU_D,
                 alpha=ALPHA,
                 discretization=wrapper,
+                backup=backup,
             )
         self.env, self.wrapped = env, wrapper is not None
         base: Any = env.unwrapped
@@ -792,15 +793,31 @@ class EnvStepCase:
 
 
 def env_cases() -> tuple[list[Case], list[EnvStepCase]]:
-    """Raw, wrapped (sampled, the wrapper's default) and wrapped (continuous) ``env.step``."""
+    """Raw and wrapped ``env.step``: sampled without and with the braking shield (the wrapper's
+    default under ctrl bounds), and continuous."""
     cases, envs = [], []
-    for key, label, wrapper in (
-        ("env_step_raw", "env.step, TwoLinkArm-v0 raw", None),
-        ("env_step_wrapped", "env.step, SafeActionWrapper (sampled, default)", "sampled"),
-        ("env_step_wrapped_continuous", "env.step, SafeActionWrapper (continuous)", "continuous"),
+    for key, label, wrapper, backup in (
+        ("env_step_raw", "env.step, TwoLinkArm-v0 raw", None, "none"),
+        ("env_step_wrapped", "env.step, SafeActionWrapper (sampled, no shield)", "sampled", "none"),
+        (
+            "env_step_wrapped_shield",
+            "env.step, SafeActionWrapper (sampled + braking shield, default)",
+            "sampled",
+            "brake",
+        ),
+        (
+            "env_step_wrapped_continuous",
+            "env.step, SafeActionWrapper (continuous)",
+            "continuous",
+            "none",
+        ),
     ):
-        env = EnvStepCase(wrapper)
-        info = {"wrapper": wrapper, "nominal": "PD kp=4, kd=2 to r=[-pi/2, 0], untimed"}
+        env = EnvStepCase(wrapper, backup)
+        info = {
+            "wrapper": wrapper,
+            "backup": backup,
+            "nominal": "PD kp=4, kd=2 to r=[-pi/2, 0], untimed",
+        }
         cases.append(Case(key, label, "env", env.step, info=info, before_round=env.reset))
         envs.append(env)
     return cases, envs
@@ -855,11 +872,20 @@ TARGETS = (
     ),
     Target(
         "wrapped_vs_raw_step",
-        "wrapped step (sampled, default) <= 1.5x the raw step",
+        "wrapped step (sampled, no shield) <= 1.5x the raw step",
         "env_step_wrapped",
         "env_step_raw",
         "<=",
         1.5,
+    ),
+    Target(
+        "wrapped_shield_vs_raw_step",
+        "wrapped step (sampled + braking shield, the default) <= 3x the raw step (issue 6)",
+        "env_step_wrapped_shield",
+        "env_step_raw",
+        "<=",
+        3.0,
+        official=False,
     ),
     Target(
         "wrapped_continuous_vs_raw_step",
