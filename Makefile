@@ -5,8 +5,9 @@ VENV := .venv
 PY := $(VENV)/bin/python
 GL_STAMP := $(VENV)/.stamp-gl
 # dev: tests and lint; ray: the Ray backend of `mjcbf bench violations` (tested);
+# rl: Stable-Baselines3 and torch for `mjcbf bench rl` (tested);
 # peers: the alternatives `mjcbf bench speed` compares with (cvxpy, cbfpy + JAX), for `make bench`.
-EXTRAS ?= dev,ray
+EXTRAS ?= dev,ray,rl
 STAMP = $(VENV)/.stamp-install-$(EXTRAS)
 
 .PHONY: setup gl demo test lint bench clean
@@ -46,7 +47,7 @@ lint: setup
 test: setup lint
 	$(PY) -m pytest
 
-bench: EXTRAS = dev,ray,peers
+bench: EXTRAS = dev,ray,rl,peers
 bench: setup
 	$(PY) -m mjcbf.cli bench speed --out benchmarks/results/speed
 	$(PY) -m mjcbf.cli bench violations --out benchmarks/results/violations
