@@ -115,7 +115,7 @@ def test_reward_and_info_terms() -> None:
     assert reward == pytest.approx(info["reward_tracking"] + info["reward_ctrl"])
     assert info["reward_ctrl"] == pytest.approx(-0.5 * (0.2**2 + 0.4**2))
     assert info["reward_tracking"] < 0.0 and not terminated and not truncated
-    assert set(info) == {"reward_tracking", "reward_ctrl", "V", "cost"}
+    assert set(info) == {"reward_tracking", "reward_ctrl", "V", "cost", "violation_steps"}
 
 
 def test_cost_is_set_by_any_physics_step_inside_the_obstacle() -> None:
@@ -127,6 +127,7 @@ def test_cost_is_set_by_any_physics_step_inside_the_obstacle() -> None:
     env.set_state(q, np.array([-1.0, 0.0]))
     _, _, _, _, info = env.step(np.zeros(2))
     assert info["cost"] == 1.0
+    assert 1 <= info["violation_steps"] <= 20
 
 
 def test_unfiltered_paper_scenario_enters_the_obstacle() -> None:

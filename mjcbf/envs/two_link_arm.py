@@ -44,7 +44,8 @@ class TwoLinkArmEnv(MujocoEnv):
     position [m], obstacle centre y_o [m] and radius δ_o [m].
     Reward: -(‖wrap(q - r)‖² + c ‖ctrl‖²), the soft objective (4) with a control cost.
     ``info``: ``reward_tracking``, ``reward_ctrl``, ``V`` (end effector to obstacle surface [m]
-    after the step) and ``cost`` (1.0 if V < 0 after any physics step of this env step, else 0.0).
+    after the step), ``cost`` (1.0 if V < 0 after any physics step of this env step, else 0.0)
+    and ``violation_steps`` (how many of its physics steps ended with V < 0).
 
     ``reset(options={"scenario": "paper"})`` (or ``"paper-vertical"``) starts the exact set-up of
     Sec. 5.1; a plain reset samples q and a small q̇ with h̃ ≥ 0.05 m for any τ_d ≤ 1.8 s, a
@@ -105,7 +106,7 @@ class TwoLinkArmEnv(MujocoEnv):
         self.obstacle_center = np.array(self.params.obstacle_center, dtype=np.float64)
         self.obstacle_radius = self.params.obstacle_radius
         self._scenario_options: dict[str, Any] = {}
-        self._substep_cost = 0.0
+        self._violation_steps = 0  # physics steps with V < 0 in the current env step
         asset = resources.files("mjcbf.assets").joinpath("two_link_arm.xml")
         MujocoEnv.__init__(
             self,
@@ -150,7 +151,7 @@ class TwoLinkArmEnv(MujocoEnv):
         for _ in range(n_frames):
             mujoco.mj_step(self.model, self.data)
             if self.surface_distance() < 0.0:
-                self._substep_cost = 1.0
+                self._violation_steps += 1
 
     # --- quantities -----------------------------------------------------------------------
     @property
@@ -190,22 +191,27 @@ class TwoLinkArmEnv(MujocoEnv):
         )
 
     # --- Gymnasium API ----------------------------------------------------------------------
-    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
-        self._substep_cost = 0.0
-        self.do_simulation(action, self.frame_skip)
+    def _reward_terms(self) -> dict[str, float]:
+        """The terms of the reward after a step, each reported in ``info``; the reward is their
+        sum: tracking -‖wrap(q - r)‖² [rad²] and control cost -c ‖ctrl‖²."""
         tracking = float(np.sum(wrap_angle(self.data.qpos - self.reference) ** 2))
         ctrl = float(np.sum(np.square(self.data.ctrl)))
-        reward_tracking, reward_ctrl = -tracking, -self.ctrl_cost_weight * ctrl
+        return {"reward_tracking": -tracking, "reward_ctrl": -self.ctrl_cost_weight * ctrl}
+
+    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
+        self._violation_steps = 0
+        self.do_simulation(action, self.frame_skip)
+        terms = self._reward_terms()
         obs = self._get_obs()
         info = {
-            "reward_tracking": reward_tracking,
-            "reward_ctrl": reward_ctrl,
+            **terms,
             "V": self.surface_distance(),
-            "cost": self._substep_cost,
+            "cost": float(self._violation_steps > 0),
+            "violation_steps": self._violation_steps,
         }
         if self.render_mode == "human":
             self.render()
-        return obs, reward_tracking + reward_ctrl, False, False, info
+        return obs, sum(terms.values()), False, False, info
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
