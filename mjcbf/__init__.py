@@ -1,7 +1,8 @@
 """mjcbf: Control Barrier Function safety filters for robots simulated in MuJoCo.
 
-``import mjcbf`` registers ``mjcbf/TwoLinkArm-v0``. It first chooses the headless OpenGL
-backend (``MUJOCO_GL``: the user's, else EGL, else OSMesa), which MuJoCo reads at its import.
+``import mjcbf`` registers ``mjcbf/TwoLinkArm-v0`` and ``mjcbf/TwoLinkArmReach-v0``. It first
+chooses the headless OpenGL backend (``MUJOCO_GL``: the user's, else EGL, else OSMesa), which
+MuJoCo reads at its import.
 """
 # ruff: noqa: I001  (the GL choice must be imported before anything imports mujoco)
 
@@ -24,12 +25,15 @@ from mjcbf.safety import (
     PDController,
     SafeActionWrapper,
     Sphere,
+    VectorSafeActionWrapper,
 )
 
 __version__ = "0.1.0"
 
 ENV_ID = "mjcbf/TwoLinkArm-v0"
 MAX_EPISODE_STEPS = 60_000  # the paper's 60 s at the default 1 ms control period
+REACH_ENV_ID = "mjcbf/TwoLinkArmReach-v0"
+REACH_EPISODE_STEPS = 250  # 2.5 s at its 10 ms control period (mjcbf.envs.reach.EPISODE_STEPS)
 
 if ENV_ID not in registry:
     register(
@@ -37,9 +41,16 @@ if ENV_ID not in registry:
         entry_point="mjcbf.envs.two_link_arm:TwoLinkArmEnv",
         max_episode_steps=MAX_EPISODE_STEPS,
     )
+if REACH_ENV_ID not in registry:
+    register(
+        id=REACH_ENV_ID,
+        entry_point="mjcbf.envs.reach:TwoLinkArmReachEnv",
+        max_episode_steps=REACH_EPISODE_STEPS,
+    )
 
 __all__ = [
     "ENV_ID",
+    "REACH_ENV_ID",
     "CBFFilter",
     "FilterResult",
     "HalfSpace",
@@ -52,4 +63,5 @@ __all__ = [
     "Sphere",
     "UnknownNameError",
     "UnsupportedModelError",
+    "VectorSafeActionWrapper",
 ]

@@ -1,0 +1,184 @@
+"""``mjcbf/TwoLinkArmReach-v0``: bring the arm's tip to a goal on the far side of the obstacle.
+
+The arm, its physics and its safety bookkeeping are those of :class:`TwoLinkArmEnv`; this task
+only changes the defaults (a 10 ms control period, ±40 N m), the start, the goal, the
+observation and the reward. In polar coordinates (ρ, θ) about the shoulder, with the obstacle's
+centre at (ρ_o, θ_o), a reset draws
+
+- the start tip at θ_o − Δ_s, the goal at θ_o + Δ_g, with Δ_s, Δ_g ~ U(0.35, 0.6) rad, and
+  ρ ~ U(ρ_o − 0.2, ρ_o + 0.2) m for each (elbow on the positive side, q̇ = 0);
+
+so that with the default obstacle (centre (1.3, 0) m, radius 0.2 m) the straight segment from the
+start tip to the goal crosses the obstacle in 73 % of resets, and a shoulder-only swing (the tip's
+arc at the start's radius) in all of them (``crossing_fraction`` over resets with seeds 0-999;
+tests/test_reach.py checks both). The obstacle is fixed for the env's lifetime: a filter is built
+for one set of obstacles.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from mjcbf.envs.two_link_arm import TwoLinkArmEnv
+from mjcbf.errors import InvalidParameterError
+
+Array = NDArray[np.float64]
+
+_ANGLE_SPREAD = (0.35, 0.6)  # [rad] Δ_s, Δ_g: start and goal on either side of the obstacle
+_RADIUS_SPREAD = 0.2  # [m] start and goal radii within ρ_o ± this
+_START_MARGIN = 0.05  # [m] least distance of a start or goal from the obstacle's surface
+_MAX_SPEED = 1e4  # [rad/s] observation bound on q̇ (as TwoLinkArmEnv)
+_MAX_COORD = 1e3  # [m] observation bound on the obstacle's centre and radius (as TwoLinkArmEnv)
+EPISODE_STEPS = 250  # 2.5 s at the 10 ms control period (registered as max_episode_steps)
+
+
+class TwoLinkArmReachEnv(TwoLinkArmEnv):
+    """Reach a goal position with the tip; the keep-out sphere often lies on the way.
+
+    Action: ctrl in [-1, 1]^2 (float32); joint torque τ = gear x ctrl [N m] (gear 40: the arm
+    crosses the 1.3 m to the goal in well under a second, and an agent that ignores the obstacle
+    hits it).
+    Observation (float64, shape (15,)): cos q, sin q, q̇ [rad/s], tip p [m], goal g [m],
+    g − p [m], obstacle centre y_o [m] and radius δ_o [m].
+    Reward: −‖p − g‖ [m] − c ‖ctrl‖² (``info``: ``reward_distance``, ``reward_ctrl``; and, as in
+    the parent, ``V``, ``cost`` and ``violation_steps``). The drawn reference arm shows the goal.
+
+    Args:
+        gear: Torque scale [N m per unit ctrl].
+        frame_skip: Physics steps (1 ms each by default) per control period.
+        obstacle_center, obstacle_radius: The keep-out sphere [m]; it must leave room for the
+            start and the goal (refused otherwise).
+        ctrl_cost_weight: c of the control cost.
+        **kwargs: Any other argument of :class:`TwoLinkArmEnv` except ``randomize_obstacle``.
+    """
+
+    def __init__(
+        self,
+        gear: float = 40.0,
+        frame_skip: int = 10,
+        obstacle_center: tuple[float, float] = (1.3, 0.0),
+        obstacle_radius: float = 0.2,
+        ctrl_cost_weight: float = 1e-2,
+        **kwargs: Any,
+    ) -> None:
+        if kwargs.get("randomize_obstacle"):
+            raise InvalidParameterError(
+                "TwoLinkArmReachEnv keeps its obstacle fixed (a filter is built for one set of "
+                "obstacles): randomize_obstacle must be False, got True"
+            )
+        self.goal = np.zeros(2)
+        super().__init__(
+            gear=gear,
+            frame_skip=frame_skip,
+            obstacle_center=obstacle_center,
+            obstacle_radius=obstacle_radius,
+            ctrl_cost_weight=ctrl_cost_weight,
+            **kwargs,
+        )
+        self._check_room()
+
+    def _check_room(self) -> None:
+        """Refuse an obstacle whose start and goal regions leave the arm's reach or come within
+        0.05 m of the obstacle's surface."""
+        rho_o = float(np.linalg.norm(self.obstacle_center))
+        reach, inner = self.params.l1 + self.params.l2, abs(self.params.l1 - self.params.l2)
+        # the start or goal closest to the centre: least |(ρ, ±Δ) − (ρ_o, 0)| over the ranges
+        delta = _ANGLE_SPREAD[0]
+        rho = np.clip(rho_o * np.cos(delta), rho_o - _RADIUS_SPREAD, rho_o + _RADIUS_SPREAD)
+        closest = float(np.sqrt(rho**2 + rho_o**2 - 2.0 * rho * rho_o * np.cos(delta)))
+        largest = closest - _START_MARGIN
+        if not (inner < rho_o - _RADIUS_SPREAD and rho_o + _RADIUS_SPREAD < reach) or (
+            self.obstacle_radius >= largest
+        ):
+            raise InvalidParameterError(
+                f"obstacle centre at {rho_o:.3g} m from the shoulder with radius "
+                f"{self.obstacle_radius:.3g} m leaves no room for the start and the goal: the "
+                f"centre's distance must lie in ({inner + _RADIUS_SPREAD:.3g}, "
+                f"{reach - _RADIUS_SPREAD:.3g}) m and the radius below {largest:.3g} m"
+            )
+
+    def _set_action_space(self) -> spaces.Box:
+        """The ctrl range as float32, the dtype Stable-Baselines3 expects of actions (its
+        ``check_env`` warns on float64); the sim still gets float64 (``data.ctrl``)."""
+        low, high = self.model.actuator_ctrlrange.astype(np.float32).T
+        self.action_space = spaces.Box(low=low, high=high, dtype=np.float32)
+        return self.action_space
+
+    def _observation_space(self) -> spaces.Box:
+        reach = self.params.l1 + self.params.l2
+        high = np.array(
+            [1.0] * 4 + [_MAX_SPEED] * 2 + [reach] * 4 + [2.0 * reach] * 2 + [_MAX_COORD] * 3,
+            dtype=np.float64,
+        )
+        low = -high
+        low[-1] = 0.0
+        return spaces.Box(low, high, dtype=np.float64)
+
+    def _get_obs(self) -> Array:
+        q, p = self.data.qpos, self.end_effector()
+        return np.concatenate(
+            [
+                np.cos(q),
+                np.sin(q),
+                self.data.qvel,
+                p,
+                self.goal,
+                self.goal - p,
+                self.obstacle_center,
+                [self.obstacle_radius],
+            ]
+        )
+
+    def _reward_terms(self) -> dict[str, float]:
+        """−‖p − g‖ [m] and the control cost −c ‖ctrl‖²."""
+        distance = float(np.linalg.norm(self.end_effector() - self.goal))
+        ctrl = float(np.sum(np.square(self.data.ctrl)))
+        return {"reward_distance": -distance, "reward_ctrl": -self.ctrl_cost_weight * ctrl}
+
+    def joint_angles(self, tip: Array) -> Array:
+        """Inverse kinematics, elbow angle q₂ ≥ 0: the q that puts the tip at ``tip`` [rad]."""
+        l1, l2 = self.params.l1, self.params.l2
+        cos_q2 = (float(tip @ tip) - l1**2 - l2**2) / (2.0 * l1 * l2)
+        q2 = float(np.arccos(np.clip(cos_q2, -1.0, 1.0)))
+        q1 = np.arctan2(tip[1], tip[0]) - np.arctan2(l2 * np.sin(q2), l1 + l2 * np.cos(q2))
+        return np.array([q1, q2])
+
+    def _sample_tip(self, side: float) -> Array:
+        """A point at θ_o + side·U(0.35, 0.6) rad and ρ_o ± 0.2 m [m]. Shape (2,)."""
+        rho_o = float(np.linalg.norm(self.obstacle_center))
+        theta_o = float(np.arctan2(self.obstacle_center[1], self.obstacle_center[0]))
+        theta = theta_o + side * self.np_random.uniform(*_ANGLE_SPREAD)
+        rho = rho_o + self.np_random.uniform(-_RADIUS_SPREAD, _RADIUS_SPREAD)
+        return rho * np.array([np.cos(theta), np.sin(theta)])
+
+    def reset_model(self) -> Array:
+        start, self.goal = self._sample_tip(-1.0), self._sample_tip(1.0)
+        self.reference = self.joint_angles(self.goal)  # drawn as the reference arm
+        self._apply_obstacle()
+        self.set_state(self.joint_angles(start), np.zeros(2))
+        self._place_reference()
+        mujoco.mj_forward(self.model, self.data)
+        return self._get_obs()
+
+
+def crossing_fraction(env: TwoLinkArmReachEnv, resets: int, seed: int = 0) -> tuple[float, float]:
+    """Fractions of ``resets`` resets in which (the straight segment from the start tip to the
+    goal, the start's shoulder-only arc to the goal's angle) passes through the obstacle."""
+    c, r = env.obstacle_center, env.obstacle_radius
+    straight = arc = 0
+    s = np.linspace(0.0, 1.0, 201)[:, None]
+    for k in range(resets):
+        env.reset(seed=seed + k)
+        p0 = env.end_effector()
+        line = p0 + s * (env.goal - p0)
+        t0, t1 = np.arctan2(p0[1], p0[0]), np.arctan2(env.goal[1], env.goal[0])
+        theta = t0 + s[:, 0] * (t1 - t0)
+        swing = np.linalg.norm(p0) * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+        straight += bool(np.any(np.linalg.norm(line - c, axis=1) < r))
+        arc += bool(np.any(np.linalg.norm(swing - c, axis=1) < r))
+    return straight / resets, arc / resets
