@@ -3,4 +3,4 @@
 Each submodule provides ``add_arguments(parser)`` and ``run(args) -> int``.
 """
 
-BENCHMARKS = ("violations", "speed")
+BENCHMARKS = ("violations", "speed", "rl")

@@ -1,0 +1,143 @@
+"""``mjcbf bench rl``: a short PPO run, the bookkeeping, the ground truth it counts, bad options."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import mjcbf
+from mjcbf.bench import rl
+from mjcbf.cli import main
+
+pytest.importorskip("stable_baselines3")
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """One seed, 1024 env steps each way (two PPO rollouts of 512), one eval episode."""
+    out = tmp_path_factory.mktemp("rl")
+    argv = ["bench", "rl", "--timesteps", "1024", "--n-steps", "512", "--seeds", "1"]
+    assert main([*argv, "--eval-episodes", "1", "--out", str(out), "--quiet"]) == 0
+    results: dict[str, Any] = json.loads((out / "results.json").read_text())
+    results["_out"] = out
+    return results
+
+
+def test_short_run_with_the_filter_never_violates(short_run: dict[str, Any]) -> None:
+    by_key = {r["key"]: r for r in short_run["runs"]}
+    assert set(by_key) == {"unfiltered/seed0", "filtered/seed0"}
+    filtered, unfiltered = by_key["filtered/seed0"], by_key["unfiltered/seed0"]
+    assert filtered["timesteps"] == unfiltered["timesteps"] == 1024
+    assert filtered["violation_steps"] == 0 and filtered["cost_steps"] == 0
+    assert filtered["eval"]["filtered"]["violation_steps"] == 0
+    assert 0.0 < filtered["intervention_rate"] <= 1.0  # the filter did act
+    assert unfiltered["intervention_rate"] is None and unfiltered["infeasible_steps"] is None
+    assert filtered["episodes"] == 4 == len(filtered["curve"]["return"])  # 1024 / 250
+    assert short_run["summary"]["targets"]["zero_violations_with_filter"] is True
+
+
+def test_results_have_exactly_the_documented_keys(short_run: dict[str, Any]) -> None:
+    assert set(short_run) - {"_out"} == set(rl.RESULT_KEYS)
+    for record in short_run["runs"]:
+        assert list(record) == list(rl.RUN_KEYS)
+        assert set(record["eval"]) == {"unfiltered", "filtered"}
+        for evaluation in record["eval"].values():
+            assert list(evaluation) == list(rl.EVAL_KEYS)
+            assert len(evaluation["returns"]) == 1
+        assert set(record["curve"]) == {"timesteps", "return", "cumulative_violation_steps"}
+    assert list(short_run["summary"]["targets"]) == list(rl.TARGET_KEYS)
+    readme = README.read_text(encoding="utf-8")
+    for key in (*rl.RESULT_KEYS, *rl.RUN_KEYS, *rl.EVAL_KEYS, *rl.TARGET_KEYS):
+        assert f"``{key}``" in (rl.__doc__ or ""), key
+        assert f"`{key}`" in readme, key
+    out: Path = short_run["_out"]
+    assert (out / "training.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| filtered | 0 |" in (out / "results.md").read_text()
+
+
+def test_training_log_counts_what_the_infos_say() -> None:
+    reported: list[int] = []
+    log = rl.TrainingLog(reported.append)
+    cbf = {"active": True, "feasible": False}
+    log.update([{"violation_steps": 3, "cost": 1.0}, {"violation_steps": 0, "cost": 0.0}])
+    log.update([{"violation_steps": 0, "cost": 0.0, "cbf": cbf, "episode": {"r": -2.5}}])
+    log.flush()
+    assert (log.steps, log.violation_steps, log.cost_steps) == (3, 3, 1)
+    assert (log.filtered_steps, log.active_steps, log.infeasible_steps) == (1, 1, 1)
+    assert log.episodes == [(3, -2.5, 3)] and reported == [3]
+    summary = log.summary()
+    assert summary["intervention_rate"] == 1.0 and summary["final_return"] == -2.5
+
+
+def test_the_wrapper_cost_and_the_env_count_agree_step_by_step() -> None:
+    # Swing at full torque through the obstacle, then back: both the raw env and the filter's
+    # own monitor measure V after every physics step; the cost flags exactly the steps counted.
+    env = rl.make_env(filtered=False)
+    env.reset(seed=0)
+    base = env.unwrapped
+    monitor = mjcbf.safety.SafetyMonitor(base.model, base.obstacles, "end_effector")
+    counted = 0
+    for k in range(120):
+        action = np.array([1.0, 0.0] if k < 60 else [-1.0, 0.0], dtype=np.float32)
+        _, _, _, _, info = env.step(action)
+        assert info["cost"] == float(info["violation_steps"] > 0)
+        counted += info["violation_steps"]
+    assert counted > 0 and monitor.distance(base.data) == pytest.approx(info["V"])
+    wrapped = rl.make_env(filtered=True)
+    wrapped.reset(seed=0)
+    for _ in range(60):
+        _, _, _, _, info = wrapped.step(np.array([1.0, 0.0], dtype=np.float32))
+        assert info["cost"] == float(info["violation_steps"] > 0) == 0.0
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (
+            ["--timesteps", "100"],
+            "--timesteps must be >= --n-steps (2048), one PPO rollout, got 100",
+        ),
+        (["--seeds", "0"], "--seeds must be >= 1, got 0"),
+        (["--workers", "0"], "--workers must be >= 1, got 0"),
+        (["--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
+        (["--n-steps", "8"], "--n-steps must be >= 64 (the minibatch size), got 8"),
+        (["--time-headway", "nan"], "--time-headway must be a finite number > 0 [s], got nan"),
+        (["--alpha", "-1"], "--alpha must be > 0 [1/s], got -1.0"),
+    ],
+)
+def test_bad_options_say_what_is_valid(
+    options: list[str], message: str, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    assert main(["bench", "rl", *options, "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert capsys.readouterr().err == f"mjcbf: error: {message}\n"
+    assert not (tmp_path / "x").exists()
+
+
+def test_an_unknown_algorithm_is_an_argparse_error(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main(["bench", "rl", "--algo", "sac"])
+    assert exit_.value.code == 2
+    assert "argument --algo: invalid choice: 'sac' (choose from ppo)" in capsys.readouterr().err
+
+
+def test_missing_stable_baselines3_names_the_extra(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "stable_baselines3" else real(name, *a),
+    )
+    assert main(["bench", "rl", "--out", str(tmp_path), "--quiet"]) == 2
+    assert capsys.readouterr().err == (
+        "mjcbf: error: mjcbf bench rl needs Stable-Baselines3 and torch: pip install 'mjcbf[rl]'\n"
+    )
