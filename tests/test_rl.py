@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
 import pytest
 
-import mjcbf
 from mjcbf.bench import rl
 from mjcbf.cli import main
 
@@ -61,6 +62,18 @@ def test_results_have_exactly_the_documented_keys(short_run: dict[str, Any]) -> 
     assert "| filtered | 0 |" in (out / "results.md").read_text()
 
 
+def test_a_process_pool_gives_the_run_one_process_gives() -> None:
+    specs = [rl.RunSpec(0, True, 64, eval_episodes=1, ppo=rl.PPOSettings(n_steps=64))]
+    pooled = rl.run_all(specs, workers=2, progress=False)  # a spawned worker
+    alone = rl.run_all(specs, workers=1, progress=False)  # this process
+
+    def deterministic(record: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in record.items() if k not in ("wall_s", "s_per_1k_steps")}
+
+    assert pooled[0]["key"] == "filtered/seed0" and pooled[0]["timesteps"] == 64
+    assert deterministic(pooled[0]) == deterministic(alone[0])
+
+
 def test_training_log_counts_what_the_infos_say() -> None:
     reported: list[int] = []
     log = rl.TrainingLog(reported.append)
@@ -75,25 +88,41 @@ def test_training_log_counts_what_the_infos_say() -> None:
     assert summary["intervention_rate"] == 1.0 and summary["final_return"] == -2.5
 
 
-def test_the_wrapper_cost_and_the_env_count_agree_step_by_step() -> None:
-    # Swing at full torque through the obstacle, then back: both the raw env and the filter's
-    # own monitor measure V after every physics step; the cost flags exactly the steps counted.
+def _towards_obstacle(env: Any) -> np.ndarray:
+    """Task-space PD that drives the tip to the obstacle's centre (ctrl, clipped)."""
+    base = env.unwrapped
+    jac = np.zeros((3, 2))
+    mujoco.mj_jacSite(base.model, base.data, jac, None, base.model.site("end_effector").id)
+    force = 60.0 * (base.obstacle_center - base.end_effector()) - 10.0 * jac[:2] @ base.data.qvel
+    return np.clip(jac[:2].T @ force / 40.0, -1.0, 1.0).astype(np.float32)
+
+
+def test_cost_flags_exactly_the_env_steps_with_violating_physics_steps() -> None:
+    # Unfiltered: the tip coasts through the obstacle at 2 m/s (no torque, no damping).
     env = rl.make_env(filtered=False)
     env.reset(seed=0)
     base = env.unwrapped
-    monitor = mjcbf.safety.SafetyMonitor(base.model, base.obstacles, "end_effector")
-    counted = 0
-    for k in range(120):
-        action = np.array([1.0, 0.0] if k < 60 else [-1.0, 0.0], dtype=np.float32)
-        _, _, _, _, info = env.step(action)
+    q = base.joint_angles(base.obstacle_center + np.array([0.0, -0.35]))  # 0.15 m below it
+    base.set_state(q, np.zeros(2))
+    jac = np.zeros((3, 2))
+    mujoco.mj_jacSite(base.model, base.data, jac, None, base.model.site("end_effector").id)
+    base.set_state(q, np.linalg.solve(jac[:2], [0.0, 2.0]))
+    counts = []
+    for _ in range(40):
+        _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
         assert info["cost"] == float(info["violation_steps"] > 0)
-        counted += info["violation_steps"]
-    assert counted > 0 and monitor.distance(base.data) == pytest.approx(info["V"])
+        counts.append(info["violation_steps"])
+    assert sum(counts) > 150 and max(counts) == 10  # 0.4 m at 2 m/s: about 200 physics steps
+    # Filtered: the same kind of drive, by a PD that pushes into the obstacle, never gets in.
     wrapped = rl.make_env(filtered=True)
     wrapped.reset(seed=0)
-    for _ in range(60):
-        _, _, _, _, info = wrapped.step(np.array([1.0, 0.0], dtype=np.float32))
-        assert info["cost"] == float(info["violation_steps"] > 0) == 0.0
+    active, min_V = 0, np.inf
+    for _ in range(100):
+        _, _, _, _, info = wrapped.step(_towards_obstacle(wrapped))
+        assert info["cost"] == info["violation_steps"] == 0
+        active += info["cbf"]["active"]
+        min_V = min(min_V, info["V"])
+    assert active > 10 and min_V < 0.05  # pushed hard, held just outside
 
 
 @pytest.mark.parametrize(
@@ -123,7 +152,9 @@ def test_an_unknown_algorithm_is_an_argparse_error(capsys: pytest.CaptureFixture
     with pytest.raises(SystemExit) as exit_:
         main(["bench", "rl", "--algo", "sac"])
     assert exit_.value.code == 2
-    assert "argument --algo: invalid choice: 'sac' (choose from ppo)" in capsys.readouterr().err
+    assert re.search(
+        r"argument --algo: invalid choice: 'sac' \(choose from '?ppo'?\)", capsys.readouterr().err
+    )
 
 
 def test_missing_stable_baselines3_names_the_extra(

@@ -263,8 +263,9 @@ def _train_reporting(spec: RunSpec, queue: Any) -> dict[str, Any]:
 
 
 def run_all(specs: Sequence[RunSpec], workers: int, progress: bool) -> list[dict[str, Any]]:
-    """Train every run (in a pool of ``workers`` spawned processes when > 1), one progress bar
-    over all their env steps; the records in ``specs`` order."""
+    """Train every run (in a pool of ``workers`` spawned processes when > 1, the filtered runs,
+    about twice as slow, first), one progress bar over all their env steps; the records in
+    ``specs`` order."""
     total = sum(s.rollout_timesteps for s in specs)
     bar = tqdm(
         total=total, desc="PPO env steps", unit="step", unit_scale=True, disable=not progress
@@ -278,13 +279,14 @@ def run_all(specs: Sequence[RunSpec], workers: int, progress: bool) -> list[dict
         context = multiprocessing.get_context("spawn")  # no torch or MuJoCo state crosses a fork
         with context.Manager() as manager, ProcessPoolExecutor(workers, context) as pool:
             queue = manager.Queue()
-            futures = [pool.submit(_train_reporting, spec, queue) for spec in specs]
-            pending = set(futures)
+            first = sorted(specs, key=lambda s: not s.filtered)
+            futures = {spec: pool.submit(_train_reporting, spec, queue) for spec in first}
+            pending = set(futures.values())
             while pending:
                 _, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                 while not queue.empty():
                     bar.update(queue.get())
-            return [f.result() for f in futures]
+            return [futures[spec].result() for spec in specs]
 
 
 def summarize(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
