@@ -3,6 +3,9 @@
 # ruff: noqa: I001  (mjcbf first: it chooses the headless GL backend before mujoco loads)
 from __future__ import annotations
 
+import warnings
+from collections.abc import Callable
+
 import mjcbf  # noqa: F401
 import mujoco
 import numpy as np
@@ -52,6 +55,19 @@ def arm_params(request: pytest.FixtureRequest) -> ArmParameters:
 @pytest.fixture
 def chain_model() -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(CHAIN_XML)
+
+
+@pytest.fixture
+def warnings_of() -> Callable[..., list[str]]:
+    """``warnings_of(check, *args)``: the messages of every warning ``check(*args)`` gives."""
+
+    def run(check: Callable[..., object], *args: object, **kwargs: object) -> list[str]:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check(*args, **kwargs)
+        return [str(w.message) for w in caught]
+
+    return run
 
 
 @pytest.fixture

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import warnings
+from collections.abc import Callable
 
 import gymnasium as gym
 import mujoco
@@ -21,12 +21,9 @@ def test_registered_with_max_episode_steps() -> None:
     assert spec.max_episode_steps == mjcbf.MAX_EPISODE_STEPS == 60_000
 
 
-def test_check_env_passes_without_any_warning() -> None:
+def test_check_env_passes_without_any_warning(warnings_of: Callable[..., list[str]]) -> None:
     env = gym.make(mjcbf.ENV_ID)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env.unwrapped, skip_render_check=True)
-    assert [str(w.message) for w in caught] == []
+    assert warnings_of(check_env, env.unwrapped, skip_render_check=True) == []
 
 
 def _rollout(seed: int, steps: int = 200) -> list[np.ndarray]:

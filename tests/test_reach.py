@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import warnings
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -23,24 +23,20 @@ def test_registered_with_a_2_5_s_episode_at_10_ms() -> None:
     np.testing.assert_array_equal(env.unwrapped.model.actuator_gear[:, 0], [40.0, 40.0])  # type: ignore[attr-defined]
 
 
-def test_gymnasium_check_env_is_silent() -> None:
+def test_gymnasium_check_env_is_silent(warnings_of: Callable[..., list[str]]) -> None:
     env = gym.make(mjcbf.REACH_ENV_ID)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env.unwrapped, skip_render_check=True)
-    assert [str(w.message) for w in caught] == []
+    assert warnings_of(check_env, env.unwrapped, skip_render_check=True) == []
 
 
 @pytest.mark.parametrize("filtered", [False, True], ids=["raw", "SafeActionWrapper"])
-def test_stable_baselines3_check_env_is_silent(filtered: bool) -> None:
+def test_stable_baselines3_check_env_is_silent(
+    filtered: bool, warnings_of: Callable[..., list[str]]
+) -> None:
     sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
     env: gym.Env[np.ndarray, np.ndarray] = gym.make(mjcbf.REACH_ENV_ID)
     if filtered:
         env = mjcbf.SafeActionWrapper(env, env.unwrapped.obstacles)  # type: ignore[attr-defined]
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        sb3_checker.check_env(env)
-    assert [str(w.message) for w in caught] == []
+    assert warnings_of(sb3_checker.check_env, env) == []
 
 
 def test_the_obstacle_is_often_on_the_way() -> None:
