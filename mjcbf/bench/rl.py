@@ -391,9 +391,9 @@ def markdown(results: dict[str, Any]) -> str:
         "# Safe RL: PPO with and without the CBF filter",
         "",
         f"`mjcbf bench rl --algo {s['algo']} --timesteps {s['timesteps']} --seeds "
-        f"{len(s['seeds'])}` on `{s['env_id']}` (τ_d = {s['time_headway_s']} s, "
-        f"α = {s['alpha_per_s']} h̃ /s); {results['machine']['cpu']}, "
-        f"{results['wall_time_s']:.0f} s wall.",
+        f"{len(s['seeds'])} --workers {s['workers']}` on `{s['env_id']}` (τ_d = "
+        f"{s['time_headway_s']:g} s, α(h̃) = {s['alpha_per_s']:g} h̃ [1/s]); "
+        f"{results['machine']['cpu']}, {results['wall_time_s']:.0f} s wall.",
         "",
         "| training | violating physics steps (training) | final training return | eval return "
         "| eval violating steps | intervention rate | infeasible steps | s per 1k steps |",
@@ -415,12 +415,31 @@ def markdown(results: dict[str, Any]) -> str:
     gap = "–" if t["return_gap"] is None else f"{100 * t['return_gap']:+.1f} %"
     lines += [
         "",
+        "Final policies, mean over seeds of "
+        f"{s['eval_episodes']} deterministic episodes each (seeds {s['eval_seed']}...): return "
+        "/ violating physics steps / intervention rate.",
+        "",
+        "| trained | evaluated without the filter | evaluated with the filter |",
+        "|---|---|---|",
+    ]
+    for trained in ("unfiltered", "filtered"):
+        cells = []
+        for env in ("unfiltered", "filtered"):
+            evals = [
+                r["eval"][env] for r in results["runs"] if r["filtered"] == (trained == "filtered")
+            ]
+            cells.append(
+                f"{np.mean([e['return_mean'] for e in evals]):.1f} / "
+                f"{sum(e['violation_steps'] for e in evals)} / "
+                f"{np.mean([e['intervention_rate'] for e in evals]):.3f}"
+            )
+        lines.append(f"| {trained} | {cells[0]} | {cells[1]} |")
+    lines += [
+        "",
         f"Targets: zero violating steps with the filter: {t['zero_violations_with_filter']}; "
         f"without it: {t['unfiltered_violation_steps']}; filtered eval return vs unfiltered: "
-        f"{gap} (within 10 %: {t['return_within_10pct']}).",
-        "",
-        "Eval: each final policy on the env it was trained on, "
-        f"{s['eval_episodes']} episodes (seeds {s['eval_seed']}...).",
+        f"{gap} (within 10 %: {t['return_within_10pct']}; eval returns, each policy on the env "
+        "it was trained on).",
         "",
     ]
     return "\n".join(lines)
