@@ -169,6 +169,21 @@ def test_the_per_sub_env_factory_pickles_and_runs_in_async_vector_envs() -> None
         vec.close()
 
 
+def test_the_wrapper_runs_in_stable_baselines3_subprocess_envs() -> None:
+    vec_env = pytest.importorskip("stable_baselines3.common.vec_env")
+    # forkserver (SB3's default here): each env fn crosses to its process pickled
+    venv = vec_env.SubprocVecEnv([lambda: SAFE(gym.make(mjcbf.REACH_ENV_ID))] * 2)
+    try:
+        venv.seed(0)
+        venv.reset()
+        for _ in range(10):
+            _, _, _, infos = venv.step(np.ones((2, 2), dtype=np.float32))
+        assert [info["cost"] for info in infos] == [0.0, 0.0]
+        assert all(info["cbf"]["feasible"] for info in infos)
+    finally:
+        venv.close()
+
+
 def test_a_live_vector_wrapper_refuses_to_pickle() -> None:
     vec = _vector(AutoresetMode.NEXT_STEP, per_sub_env=False)
     with pytest.raises(TypeError, match=r"VectorSafeActionWrapper is not picklable"):
