@@ -40,9 +40,9 @@ EPISODE_STEPS = 250  # 2.5 s at the 10 ms control period (registered as max_epis
 class TwoLinkArmReachEnv(TwoLinkArmEnv):
     """Reach a goal position with the tip; the keep-out sphere often lies on the way.
 
-    Action: ctrl in [-1, 1]^2 (float32); joint torque τ = gear x ctrl [N m] (gear 40: the arm
-    crosses the 1.3 m to the goal in well under a second, and an agent that ignores the obstacle
-    hits it).
+    Action: ctrl in [-1, 1]^2 (float32); joint torque τ = gear x ctrl [N m] (gear 40: PPO learns
+    to reach in about 60k steps, and without the filter it entered the obstacle during 63 344
+    physics steps of 2 x 151 552 env steps of training, ``benchmarks/results/rl``).
     Observation (float64, shape (15,)): cos q, sin q, q̇ [rad/s], tip p [m], goal g [m],
     g − p [m], obstacle centre y_o [m] and radius δ_o [m].
     Reward: −‖p − g‖ [m] − c ‖ctrl‖² (``info``: ``reward_distance``, ``reward_ctrl``; and, as in
