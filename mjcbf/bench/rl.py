@@ -497,6 +497,7 @@ def run(args: argparse.Namespace) -> int:
         "torch": torch.__version__,
         "stable_baselines3": stable_baselines3.__version__,
     }
+    code = report.code_info()  # before training: the code that runs, not what HEAD is after
     start = time.perf_counter()
     runs = run_all(specs, args.workers, progress=not args.quiet)
     results = {
@@ -518,7 +519,7 @@ def run(args: argparse.Namespace) -> int:
             "gear_Nm": float(probe.model.actuator_gear[0, 0]),  # type: ignore[attr-defined]
         },
         "machine": machine,
-        "code": report.code_info(),
+        "code": code,
         "wall_time_s": time.perf_counter() - start,
         "runs": runs,
         "summary": summarize(runs),
