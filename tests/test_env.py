@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import warnings
+from collections.abc import Callable
 
 import gymnasium as gym
 import mujoco
@@ -21,12 +21,9 @@ def test_registered_with_max_episode_steps() -> None:
     assert spec.max_episode_steps == mjcbf.MAX_EPISODE_STEPS == 60_000
 
 
-def test_check_env_passes_without_any_warning() -> None:
+def test_check_env_passes_without_any_warning(warnings_of: Callable[..., list[str]]) -> None:
     env = gym.make(mjcbf.ENV_ID)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env.unwrapped, skip_render_check=True)
-    assert [str(w.message) for w in caught] == []
+    assert warnings_of(check_env, env.unwrapped, skip_render_check=True) == []
 
 
 def _rollout(seed: int, steps: int = 200) -> list[np.ndarray]:
@@ -115,7 +112,7 @@ def test_reward_and_info_terms() -> None:
     assert reward == pytest.approx(info["reward_tracking"] + info["reward_ctrl"])
     assert info["reward_ctrl"] == pytest.approx(-0.5 * (0.2**2 + 0.4**2))
     assert info["reward_tracking"] < 0.0 and not terminated and not truncated
-    assert set(info) == {"reward_tracking", "reward_ctrl", "V", "cost"}
+    assert set(info) == {"reward_tracking", "reward_ctrl", "V", "cost", "violation_steps"}
 
 
 def test_cost_is_set_by_any_physics_step_inside_the_obstacle() -> None:
@@ -127,6 +124,7 @@ def test_cost_is_set_by_any_physics_step_inside_the_obstacle() -> None:
     env.set_state(q, np.array([-1.0, 0.0]))
     _, _, _, _, info = env.step(np.zeros(2))
     assert info["cost"] == 1.0
+    assert 1 <= info["violation_steps"] <= 20
 
 
 def test_unfiltered_paper_scenario_enters_the_obstacle() -> None:
