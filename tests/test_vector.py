@@ -6,6 +6,7 @@ import functools
 import pickle
 from typing import Any
 
+import cloudpickle
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -184,7 +185,11 @@ def test_the_wrapper_runs_in_stable_baselines3_subprocess_envs() -> None:
         venv.close()
 
 
-def test_a_live_vector_wrapper_refuses_to_pickle() -> None:
+def test_a_live_vector_wrapper_pickles_and_steps_like_the_original() -> None:
     vec = _vector(AutoresetMode.NEXT_STEP, per_sub_env=False)
-    with pytest.raises(TypeError, match=r"VectorSafeActionWrapper is not picklable"):
-        pickle.dumps(vec)
+    vec.reset(seed=0)
+    copy = pickle.loads(cloudpickle.dumps(vec))  # make_vec keeps its env factories: closures
+    for batch in _nominal(30):
+        a, b = vec.step(batch), copy.step(batch)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[4]["cost"], b[4]["cost"])

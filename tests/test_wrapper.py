@@ -209,3 +209,20 @@ def test_filtered_actions_stay_in_a_narrower_action_space() -> None:
     for _ in range(50):
         wrapped.step(np.array([-0.3, -0.3]))
     assert all(np.all(np.abs(u) <= 0.3) for u in env.received)
+
+
+def test_a_pickled_wrapper_steps_exactly_like_the_original() -> None:
+    """Plain pickle (what spawn-based pools use) of a live wrapper: the copy computes with its
+    own buffers (the Jacobian rows stay views after unpickling) and gives identical steps."""
+    import pickle
+
+    env = SafeActionWrapper(gym.make("mjcbf/TwoLinkArm-v0", frame_skip=5), Sphere((0.0, -2.0), 0.2))
+    env.reset(seed=0, options={"scenario": "paper"})
+    env.step(np.array([0.3, -0.2]))
+    copy = pickle.loads(pickle.dumps(env))
+    for _ in range(20):
+        a = env.step(np.array([-1.0, 0.5]))
+        b = copy.step(np.array([-1.0, 0.5]))
+        np.testing.assert_array_equal(a[0], b[0])
+        assert a[4]["cbf"]["h"] == b[4]["cbf"]["h"] and a[4]["cost"] == b[4]["cost"]
+    assert copy.unwrapped.data is not env.unwrapped.data

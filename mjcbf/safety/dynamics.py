@@ -180,6 +180,12 @@ class PointDynamics:
         self._c = self._rhs[nu]  # c = qfrc_smooth − qfrc_actuator + c_act [N m]
         self._nu = nu
 
+    def __setstate__(self, state: dict[str, object]) -> None:
+        """After unpickling: the row buffers are views again (pickle copies them apart)."""
+        self.__dict__.update(state)
+        self._jacp, self._jacdot = self.jacs[:3], self.jacs[3:]
+        self._c = self._rhs[self._nu]
+
     def position(self, data: mujoco.MjData) -> Array:
         """p [m] as MuJoCo last computed it (after ``mj_kinematics``). Shape (3,)."""
         return data.site_xpos[self.id] if self.kind == "site" else data.xpos[self.id]

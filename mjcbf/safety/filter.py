@@ -85,7 +85,17 @@ def _alpha_function(alpha: Alpha) -> Callable[[float], float]:
         raise InvalidParameterError(
             f"alpha must be a gain > 0 [1/s] or an extended class-K callable, got {alpha!r}"
         )
-    return lambda h: gain * h
+    return LinearAlpha(gain)
+
+
+class LinearAlpha:
+    """α(h̃) = γ h̃ [1/s] (a class, not a lambda, so that filters pickle)."""
+
+    def __init__(self, gain: float) -> None:
+        self.gain = gain
+
+    def __call__(self, h: float) -> float:
+        return self.gain * h
 
 
 def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, Array] | None:

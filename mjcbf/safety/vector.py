@@ -10,8 +10,9 @@ Two ways to filter vectorized MuJoCo envs:
   vectorization_mode="sync"), obstacles)``, which holds one :class:`SafeActionWrapper` per
   sub-env (``vec.envs[i]``) and uses its ``filter_action``, ``start_step`` and ``step_info``.
 
-Both give the same actions and the same ``info`` (tests/test_vector.py). A live wrapper is not
-pickled (``VectorSafeActionWrapper`` refuses): pickle what builds it, as above.
+Both give the same actions and the same ``info`` (tests/test_vector.py). A live wrapper pickles
+too, with cloudpickle (``make_vec`` keeps its env factories as closures, which plain pickle
+refuses); the copy steps exactly like the original.
 """
 
 from __future__ import annotations
@@ -81,15 +82,6 @@ class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any]):
         self.wrappers = [SafeActionWrapper(sub, obstacles, **kwargs) for sub in base.envs]
         self.autoreset_mode = AutoresetMode(base.autoreset_mode)
         self._resetting = np.zeros(self.num_envs, dtype=np.bool_)  # autoreset on the next step
-
-    def __getstate__(self) -> Any:
-        """Refused: a live filter holds MuJoCo state, scratch arrays and solvers that a pickled
-        copy would not keep in step; pickle what builds it and build it where it runs."""
-        raise TypeError(
-            "VectorSafeActionWrapper is not picklable (it holds live MuJoCo state); pickle what "
-            "builds it instead, e.g. the env id and functools.partial("
-            "mjcbf.VectorSafeActionWrapper, obstacles=...)"
-        )
 
     def check_actions(self, actions: Any) -> Array:
         """The batch as float64 of shape (num_envs, nu), else ``InvalidActionError``; each row

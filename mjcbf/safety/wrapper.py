@@ -96,17 +96,15 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
 
     def _watch_physics_steps(self, base: Any) -> None:
         """Measure V after every physics step of Gymnasium's ``MujocoEnv`` (frame skip > 1)."""
-        step_sim: Callable[[Any, int], None] | None = getattr(base, "_step_mujoco_simulation", None)
-        if step_sim is None:
+        if getattr(base, "_step_mujoco_simulation", None) is None:
             return
-
-        def stepped(ctrl: Any, n_frames: int) -> None:
-            for _ in range(n_frames):
-                step_sim(ctrl, 1)
-                self._step_min_V = min(self._step_min_V, self.monitor.distance(self.data))
-
-        base._step_mujoco_simulation = stepped
+        base._step_mujoco_simulation = _PhysicsStepWatcher(self, base)
         self._watching = True
+
+    def record_V(self) -> None:
+        """Fold V of the current physics state into this env step's worst V (the watcher's
+        hook, after every physics step)."""
+        self._step_min_V = min(self._step_min_V, self.monitor.distance(self.data))
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         """Reset the env and the filter's memory of its previous answer."""
@@ -176,6 +174,26 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         self.start_step()
         obs, reward, terminated, truncated, info = self.env.step(self.filter_action(nominal))
         return obs, reward, terminated, truncated, {**info, **self.step_info(nominal)}
+
+
+class _PhysicsStepWatcher:
+    """Stands in for ``MujocoEnv._step_mujoco_simulation``: the physics steps one at a time, V
+    measured after each. A class rather than a closure so that the wrapped env pickles."""
+
+    def __init__(self, wrapper: SafeActionWrapper, base: Any) -> None:
+        self.wrapper, self.base = wrapper, base
+        # another watcher already installed on this env (a second wrapper) stays in the chain
+        self.inner: Callable[[Any, int], None] | None = base.__dict__.get(
+            "_step_mujoco_simulation"
+        )
+
+    def __call__(self, ctrl: Any, n_frames: int) -> None:
+        for _ in range(n_frames):
+            if self.inner is not None:
+                self.inner(ctrl, 1)
+            else:
+                type(self.base)._step_mujoco_simulation(self.base, ctrl, 1)
+            self.wrapper.record_V()
 
 
 def _action_bounds(model: mujoco.MjModel, space: spaces.Box) -> Bounds:
