@@ -183,9 +183,7 @@ class _PhysicsStepWatcher:
     def __init__(self, wrapper: SafeActionWrapper, base: Any) -> None:
         self.wrapper, self.base = wrapper, base
         # another watcher already installed on this env (a second wrapper) stays in the chain
-        self.inner: Callable[[Any, int], None] | None = base.__dict__.get(
-            "_step_mujoco_simulation"
-        )
+        self.inner: Callable[[Any, int], None] | None = base.__dict__.get("_step_mujoco_simulation")
 
     def __call__(self, ctrl: Any, n_frames: int) -> None:
         for _ in range(n_frames):
