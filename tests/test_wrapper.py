@@ -225,4 +225,4 @@ def test_a_pickled_wrapper_steps_exactly_like_the_original() -> None:
         b = copy.step(np.array([-1.0, 0.5]))
         np.testing.assert_array_equal(a[0], b[0])
         assert a[4]["cbf"]["h"] == b[4]["cbf"]["h"] and a[4]["cost"] == b[4]["cost"]
-    assert getattr(copy.unwrapped, "data") is not getattr(env.unwrapped, "data")
+    assert copy.data is not env.data  # the wrapper's own reference to MjData
