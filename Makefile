@@ -51,6 +51,12 @@ bench: EXTRAS = dev,ray,rl,peers
 bench: setup
 	$(PY) -m mjcbf.cli bench speed --out benchmarks/results/speed
 	$(PY) -m mjcbf.cli bench violations --out benchmarks/results/violations
+	$(PY) -m mjcbf.cli bench violations --suite certified --envs reacher arm --periods 5 10 20 \
+	  --out benchmarks/results/certified
+	$(PY) -m mjcbf.cli bench violations --suite certified --envs arm --periods 1 \
+	  --out benchmarks/results/certified-1ms
+	$(PY) -m mjcbf.cli bench rl --algo ppo --timesteps 150000 --seeds 2 --workers 2 \
+	  --out benchmarks/results/rl
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache
