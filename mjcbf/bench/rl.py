@@ -19,7 +19,8 @@ results.json:
   (training, PPO updates included), ``violation_steps`` (physics steps with V < 0 during all of
   training), ``cost_steps`` (env steps with ``info["cost"]`` = 1), ``episodes``,
   ``intervention_rate`` (env steps with ``info["cbf"]["active"]`` / env steps; null without the
-  filter), ``infeasible_steps`` (env steps the filter's QP was infeasible; null without),
+  filter), ``infeasible_steps`` (env steps with ``feasible=False``: with the braking shield, on
+  under the ctrl range, the state was not certified; null without the filter),
   ``final_return`` (mean return of the last 10 % of training episodes, at least 1), ``curve``
   (per training episode: ``timesteps`` at its end, ``return``, ``cumulative_violation_steps``)
   and ``eval``: ``{"unfiltered": ..., "filtered": ...}`` with ``EVAL_KEYS`` (``returns`` per
