@@ -565,17 +565,18 @@ def our_cases(model: mujoco.MjModel, problems: dict[str, Problem]) -> list[Case]
             alpha=ALPHA,
             ctrl_bounds="auto",
             discretization="sampled",
+            backup="none",  # the shield's cost depends on the state: see the env-step cases
         )
         data = state_data(model, Q0, QD0)
         result = sampled.filter(data, u)
         cases.append(
             Case(
                 f"filter_{key}_sampled",
-                f"ours: filter, {problem.label}, sampled ({result.solver}) (info)",
+                f"ours: filter, {problem.label}, sampled, no shield ({result.solver}) (info)",
                 "ours",
                 partial(sampled.filter, data, u),
                 problem=key,
-                info={"solver": result.solver, "discretization": "sampled"},
+                info={"solver": result.solver, "discretization": "sampled", "backup": "none"},
             )
         )
     for key in ("P1", "P8"):
