@@ -261,15 +261,20 @@ class CBFFilter:
         return barrier_rows(self._packed, self.dynamics.evaluate(data), self.tau_d)
 
     def build_qp(
-        self, data: mujoco.MjData, u_nominal: Array, u_ref: Array | None = None
+        self,
+        data: mujoco.MjData,
+        u_nominal: Array,
+        u_ref: Array | None = None,
+        rows: list[BarrierRow] | None = None,
     ) -> tuple[QP, list[BarrierRow]]:
         """Eq. 15 at the current state, as values (nothing is solved).
 
         Continuous: one row per obstacle. Sampled: the h̃ rows first (one per obstacle), then the
         V rows of every physics step of the period (see ``mjcbf.safety.sampled``), all linearized
-        at ``u_ref`` (default: û clipped to the bounds).
+        at ``u_ref`` (default: û clipped to the bounds). ``rows``: the barrier rows at this state
+        when already computed (they do not depend on u).
         """
-        rows = self.rows(data)
+        rows = self.rows(data) if rows is None else rows
         lo, hi = self.bounds if self.bounds is not None else (None, None)
         if self._prediction is None:  # dh̃/dt + α(h̃) ≥ 0 (Eq. 6 with Eqs. 12-13)
             L = np.array([row.L for row in rows])
@@ -303,7 +308,7 @@ class CBFFilter:
         if self._prediction is not None and np.max(np.abs(solution.u - u_ref)) > _RELINEARIZE:
             # The one-period map is affine in u only to first order: re-linearize once at the
             # answer, so that what remains is quadratic in the (small) change of the answer.
-            qp, rows = self.build_qp(data, u_hat, solution.u)
+            qp, rows = self.build_qp(data, u_hat, solution.u, rows)
             solution = self._solve(qp)
         self._last_u = solution.u if self._prediction is not None else None
         result = _result(u_hat, solution, min(r.h for r in rows), min(r.V for r in rows))
