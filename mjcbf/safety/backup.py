@@ -81,13 +81,11 @@ class ShieldResult(NamedTuple):
         u: The applied ctrl [ctrl units]. Shape (nu,).
         backup_weight: λ: 0 = the candidate itself, 1 = the braking plan's ctrl.
         certified: True when u leads to a certified state with V ≥ ε on the way.
-        rollouts: Braking rollouts simulated for this answer.
     """
 
     u: Array
     backup_weight: float
     certified: bool
-    rollouts: int
 
 
 class BrakingShield:
@@ -178,9 +176,7 @@ class BrakingShield:
                 return rest._replace(min_V=min(min_V, rest.min_V), stop_time=t)
             s.ctrl[:] = u
             for _ in range(n_hold):
-                mujoco.mj_step(m, s)
-                mujoco.mj_kinematics(m, s)
-                V = kernels.min_distance(dyn.position(s), *packed)
+                V = self._physics_step()
                 min_V = min(min_V, V)
                 if V < MARGIN:
                     return Certificate(False, min_V, t, "violation")
@@ -209,16 +205,21 @@ class BrakingShield:
     def _period(self, u: Array) -> bool:
         """One period from the saved start state with u held, its end state into ``_next``;
         True when V ≥ ε after every physics step of it."""
-        m, s, dyn, packed = self.model, self._scratch, self.dynamics, self._packed
+        m, s = self.model, self._scratch
         mujoco.mj_setState(m, s, self._start, self._spec)
         s.ctrl[:] = u
         safe = True
         for _ in range(self.n_steps):
-            mujoco.mj_step(m, s)
-            mujoco.mj_kinematics(m, s)
-            safe = safe and kernels.min_distance(dyn.position(s), *packed) >= MARGIN
+            safe = self._physics_step() >= MARGIN and safe
         mujoco.mj_getState(m, s, self._next, self._spec)
         return safe
+
+    def _physics_step(self) -> float:
+        """One ``mj_step`` of the scratch data; min over obstacles of V after it [m]."""
+        s = self._scratch
+        mujoco.mj_step(self.model, s)
+        mujoco.mj_kinematics(self.model, s)
+        return float(kernels.min_distance(self.dynamics.position(s), *self._packed))
 
     def _next_is_certified(self, u: Array) -> bool:
         """u keeps V ≥ ε over the period and x_{k+1}(u) is certified."""
@@ -231,41 +232,37 @@ class BrakingShield:
         mujoco.mj_getState(self.model, data, self._start, self._spec)
         # on the plan of the last answer (else the env was reset or moved: certify anew)
         known = bool(np.array_equal(self._start, self._certified_next))
-        rollouts = 1
         if self._next_is_certified(u):
-            return self._accept(u, 0.0, rollouts, phase=0)
+            return self._accept(u, 0.0, phase=0)
         if not known or self._phase == 0:  # a new hold of the plan starts here
             self._held[:] = self.braking_ctrl(data)[0]
         if not known:
-            rollouts += 1
             if not self._rollout_from(self._start).certified:
                 self._certified_next[:] = np.nan
-                u_b = self._held.copy()
-                return ShieldResult(u=u_b, backup_weight=1.0, certified=False, rollouts=rollouts)
+                return ShieldResult(u=self._held.copy(), backup_weight=1.0, certified=False)
             self._phase = 0
         u_b = self._held.copy()
         lo_w, hi_w = 0.0, 1.0  # λ = lo_w fails, λ = hi_w passes
         for _ in range(BISECTION_STEPS):
             mid = 0.5 * (lo_w + hi_w)
-            rollouts += 1
             if self._next_is_certified(u + mid * (u_b - u)):
                 hi_w = mid
             else:
                 lo_w = mid
         if hi_w == 1.0:  # on the plan: one period further into its hold
             self._period(u_b)
-            return self._accept(u_b, 1.0, rollouts, phase=(self._phase + 1) % self.hold_periods)
+            return self._accept(u_b, 1.0, phase=(self._phase + 1) % self.hold_periods)
         chosen = u + hi_w * (u_b - u)
         self._period(chosen)  # leave x_{k+1}(chosen) in _next (the last check may differ)
-        return self._accept(chosen, hi_w, rollouts, phase=0)
+        return self._accept(chosen, hi_w, phase=0)
 
     def forget(self) -> None:
         """Forget the braking plan (a new episode: the start is certified anew)."""
         self._certified_next[:] = np.nan
         self._phase = 0
 
-    def _accept(self, u: Array, weight: float, rollouts: int, phase: int) -> ShieldResult:
+    def _accept(self, u: Array, weight: float, phase: int) -> ShieldResult:
         """Keep x_{k+1}(u) (left in ``_next``) and the plan's phase there."""
         self._certified_next[:] = self._next
         self._phase = phase
-        return ShieldResult(u=u, backup_weight=weight, certified=True, rollouts=rollouts)
+        return ShieldResult(u=u, backup_weight=weight, certified=True)
