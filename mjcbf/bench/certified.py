@@ -365,12 +365,10 @@ def sweep(
     """
     from tqdm import tqdm
 
-    from mjcbf.bench.violations import run_local, run_ray
+    from mjcbf.bench.violations import run_tasks
 
     def stream(tasks: list[Any], fn: Any) -> Any:
-        if backend == "ray":
-            return run_ray(tasks, address, workers, fn)
-        return run_local(tasks, workers, fn)
+        return run_tasks(tasks, backend, workers, address, fn)
 
     start_tasks = [(c, seed, i, duration) for c in case_list for i in range(n_episodes)]
     starts: dict[str, list[Start]] = {c.key: [] for c in case_list}

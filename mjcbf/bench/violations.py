@@ -359,6 +359,19 @@ def run_ray(
             ray.shutdown()
 
 
+def run_tasks(
+    tasks: Sequence[Any],
+    backend: str,
+    workers: int,
+    address: str | None,
+    fn: Callable[[Any], Any] = _task,
+) -> Iterator[Any]:
+    """``fn`` over the tasks on the chosen backend: "ray" (``run_ray``) or "local"."""
+    if backend == "ray":
+        return run_ray(tasks, address, workers, fn)
+    return run_local(tasks, workers, fn)
+
+
 def _quantile(hist: NDArray[np.int64], q: float) -> float | None:
     """The q-quantile of a filter-time histogram [µs] (geometric bin centre), None if empty."""
     total = int(hist.sum())
@@ -450,9 +463,7 @@ def sweep(
         ``cpu_s``), sorted by configuration then episode.
     """
     tasks = tasks_of(episodes, configs)
-    stream: Iterable[dict[str, Any]] = (
-        run_ray(tasks, address, workers) if backend == "ray" else run_local(tasks, workers)
-    )
+    stream: Iterable[dict[str, Any]] = run_tasks(tasks, backend, workers, address)
     by_config: dict[str, list[dict[str, Any]]] = {c.key: [] for c in configs}
     n_configs = len(configs)
     bar = tqdm(
