@@ -19,6 +19,7 @@ from mjcbf.envs.two_link_arm import TwoLinkArmEnv
 from mjcbf.errors import InvalidParameterError
 from mjcbf.safety.backup import MARGIN
 from mjcbf.safety.filter import CBFFilter
+from mjcbf.safety.dynamics import PointDynamics
 from mjcbf.safety.monitor import SafetyMonitor
 from conftest import CHAIN_XML
 
@@ -228,6 +229,7 @@ def test_a_3_link_spatial_chain_stays_out_of_a_3d_sphere(point: str) -> None:
             break
     assert cbf.certify(data).certified
     dyn = cbf.dynamics
+    assert isinstance(dyn, PointDynamics)
     min_V, active = np.inf, 0
     for _ in range(200):
         mujoco.mj_forward(model, data)

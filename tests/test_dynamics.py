@@ -140,11 +140,6 @@ def test_a_body_can_be_the_point(arm_model: mujoco.MjModel) -> None:
             "dyntype='none'",
         ),
         (
-            '<motor joint="j" forcerange="-1 1"/>',
-            "actuator '#0' limits its force (forcerange); the clamp makes the force non-affine in "
-            "ctrl: remove forcerange and limit ctrl with ctrlrange instead",
-        ),
-        (
             '<general joint="j" gaintype="affine" gainprm="1 1 0"/>',
             "actuator '#0' has gaintype mjGAIN_AFFINE; only fixed gains (gaintype='fixed') keep "
             "the force affine in ctrl",
@@ -159,19 +154,6 @@ def test_non_affine_actuators_are_refused(actuator: str, message: str) -> None:
     with pytest.raises(UnsupportedModelError) as err:
         CBFFilter(model, [Sphere((1.0, 0.0, 0.0), 0.1)], point="s")
     assert str(err.value) == message
-
-
-def test_joint_actuator_force_limits_are_refused() -> None:
-    xml = """<mujoco><worldbody><body><joint name="j" axis="0 0 1" actuatorfrcrange="-0.5 0.5"/>
-      <geom size="0.1" pos="0.5 0 0"/><site name="s" pos="0.5 0 0"/></body></worldbody>
-      <actuator><motor joint="j"/></actuator></mujoco>"""
-    model = mujoco.MjModel.from_xml_string(xml)
-    with pytest.raises(UnsupportedModelError) as err:
-        CBFFilter(model, [Sphere((1.0, 0.0, 0.0), 0.1)], point="s")
-    assert str(err.value) == (
-        "joint 'j' limits the total actuator force on it (actuatorfrcrange); the clamp makes the "
-        "force non-affine in ctrl: remove actuatorfrcrange and limit ctrl with ctrlrange instead"
-    )
 
 
 def test_dh_dt_with_gravity_compensation_through_the_actuators(rng: np.random.Generator) -> None:

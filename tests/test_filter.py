@@ -102,7 +102,7 @@ def test_bad_arguments_are_refused_with_their_valid_range() -> None:
         CBFFilter(MODEL, [OBSTACLE], time_headway=0.0)
     with pytest.raises(InvalidParameterError, match=r"alpha must be a gain > 0 \[1/s\]"):
         CBFFilter(MODEL, [OBSTACLE], alpha=-1.0)
-    with pytest.raises(InvalidParameterError, match=r"at least one Sphere or HalfSpace"):
+    with pytest.raises(InvalidParameterError, match=r"at least one Sphere, HalfSpace or Geom"):
         CBFFilter(MODEL, [])
     with pytest.raises(InvalidParameterError, match=r"Sphere radius must be a finite number > 0"):
         Sphere((0.0, 0.0), -1.0)
@@ -122,7 +122,8 @@ def test_bad_nominal_action_is_refused() -> None:
 def test_class_k_callable_alpha_is_used() -> None:
     data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([1.0, 0.0]))
     cubic = CBFFilter(MODEL, [OBSTACLE], alpha=lambda h: 5.0 * h**3, ctrl_bounds=None)
-    qp, rows = cubic.build_qp(data, np.zeros(2))
+    qp, _ = cubic.build_qp(data, np.zeros(2))
+    rows = cubic.rows(data)
     assert qp.b[0] == pytest.approx(-(rows[0].a + 5.0 * rows[0].h ** 3))
 
 
@@ -158,7 +159,8 @@ def test_sampled_data_row_predicts_the_next_step(rng: np.random.Generator) -> No
 def test_erratum3_alpha_acts_on_h_tilde_not_on_V() -> None:
     cbf = CBFFilter(MODEL, [OBSTACLE], alpha=2.0, ctrl_bounds=None)
     data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([0.8, 0.0]))  # V̇ ≠ 0
-    qp, (row,) = cbf.build_qp(data, np.zeros(2))
+    qp, _ = cbf.build_qp(data, np.zeros(2))
+    (row,) = cbf.rows(data)
     assert abs(row.h - row.V) > 0.1  # h̃ and V differ here
     assert qp.b[0] == pytest.approx(-(row.a + 2.0 * row.h))
     assert qp.b[0] != pytest.approx(-(row.a + 2.0 * row.V))

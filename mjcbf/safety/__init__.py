@@ -4,6 +4,7 @@ from mjcbf.safety.barriers import BarrierRow, HalfSpace, Sphere
 from mjcbf.safety.controllers import PDController
 from mjcbf.safety.dynamics import PointDynamics, PointState
 from mjcbf.safety.filter import CBFFilter, FilterResult
+from mjcbf.safety.geometry import Geom, Subtree
 from mjcbf.safety.monitor import SafetyMonitor
 from mjcbf.safety.vector import VectorSafeActionWrapper
 from mjcbf.safety.wrapper import SafeActionWrapper
@@ -12,6 +13,7 @@ __all__ = [
     "BarrierRow",
     "CBFFilter",
     "FilterResult",
+    "Geom",
     "HalfSpace",
     "PDController",
     "PointDynamics",
@@ -19,5 +21,6 @@ __all__ = [
     "SafeActionWrapper",
     "SafetyMonitor",
     "Sphere",
+    "Subtree",
     "VectorSafeActionWrapper",
 ]

@@ -37,16 +37,15 @@ overpowers cannot be certified anywhere, and the filter says so: ``feasible=Fals
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.safety import kernels
-from mjcbf.safety.barriers import Obstacle, pack_obstacles
-from mjcbf.safety.dynamics import PointDynamics
+from mjcbf.safety.bounds import CtrlBox
+from mjcbf.safety.dynamics import AffineDynamics
+from mjcbf.safety.geometry import Clearance
 from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
@@ -93,9 +92,9 @@ class BrakingShield:
 
     Args:
         model: The MuJoCo model (its integrator and timestep are the ones simulated).
-        dynamics: The point kept out of the obstacles.
-        obstacles: The keep-out regions.
-        bounds: Ctrl bounds (lo, hi) [ctrl units] (±inf where unbounded).
+        dynamics: ``M q̈ = B u + c`` of the model (``mjcbf.safety.dynamics``).
+        clearance: The barriers that must keep V ≥ ε (``mjcbf.safety.geometry``).
+        box: The ctrl box, force limits included (``mjcbf.safety.bounds``).
         period_steps: Physics steps per control period N (the env's frame skip).
         horizon: Longest braking rollout [s].
         rest_speed: ‖q̇‖∞ below which the arm counts as at rest [rad/s or m/s].
@@ -105,16 +104,15 @@ class BrakingShield:
     def __init__(
         self,
         model: mujoco.MjModel,
-        dynamics: PointDynamics,
-        obstacles: Sequence[Obstacle],
-        bounds: tuple[Array, Array],
+        dynamics: AffineDynamics,
+        clearance: Clearance,
+        box: CtrlBox,
         period_steps: int,
         horizon: float = 3.0,
         rest_speed: float = 1e-3,
         max_rate: float = 100.0,
     ) -> None:
-        self.model, self.dynamics = model, dynamics
-        self.lo, self.hi = (np.asarray(b, dtype=np.float64).copy() for b in bounds)
+        self.model, self.dynamics, self.clearance, self.box = model, dynamics, clearance, box
         self.n_steps = int(period_steps)
         self.period = float(model.opt.timestep) * self.n_steps  # T [s]
         self.hold_periods = max(1, round(BRAKE_HOLD / self.period))  # H
@@ -123,7 +121,6 @@ class BrakingShield:
         self.horizon = positive("horizon", horizon, "[s]")
         self.rest_speed = positive("rest_speed", rest_speed, "[rad/s]")
         self._max_holds = max(1, int(np.ceil(self.horizon / hold)))
-        self._packed = pack_obstacles(obstacles)
         self._scratch = mujoco.MjData(model)
         self._spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
         size = mujoco.mj_stateSize(model, self._spec)
@@ -131,25 +128,21 @@ class BrakingShield:
         self._certified_next = np.full(size, np.nan)  # x_{k+1} of the last certified answer
         self._held = np.zeros(model.nu)  # the braking plan's ctrl in its current hold
         self._phase = 0  # control periods of the current hold done (0: a new hold starts)
-        span = np.where(np.isfinite(self.hi - self.lo), self.hi - self.lo, 0.0)
-        self._hold_lo = self.lo + (1.0 - HOLD_FRACTION) * span / 2.0
-        self._hold_hi = self.hi - (1.0 - HOLD_FRACTION) * span / 2.0
-        self._Mqd = np.zeros(model.nv)
+        self._Mqd, self._c = np.zeros(model.nv), np.zeros(model.nv)
         self._B_pinv: Array | None = None
 
     # -- the braking controller -------------------------------------------------------------
     def braking_ctrl(self, data: mujoco.MjData) -> tuple[Array, Array]:
         """(u_b clipped to the bounds, u_b unclipped) = B⁺(−k M q̇ − c) at the current state
         [ctrl units]; ``data`` must be current (``mj_forward``)."""
-        m, dyn = self.model, self.dynamics
+        m, actuators = self.model, self.dynamics.actuators
         mujoco.mj_mulM(m, data, self._Mqd, data.qvel)
-        c = data.qfrc_smooth - data.qfrc_actuator
-        if dyn.actuators.has_bias:
-            c = c + dyn.actuators.c_act(data)
-        if self._B_pinv is None or not dyn.actuators.constant:
-            self._B_pinv = np.asarray(np.linalg.pinv(dyn.actuators.B(data)), dtype=np.float64)
+        c = actuators.nonctrl_forces(data, self._c)
+        if self._B_pinv is None or not actuators.constant:
+            self._B_pinv = np.asarray(np.linalg.pinv(actuators.B(data)), dtype=np.float64)
         raw = self._B_pinv @ (-self.rate * self._Mqd - c)
-        return np.minimum(np.maximum(raw, self.lo), self.hi), raw
+        lo, hi = self.box.at(data)
+        return np.minimum(np.maximum(raw, lo), hi), raw
 
     # -- certification ------------------------------------------------------------------------
     def certify(self, data: mujoco.MjData) -> Certificate:
@@ -161,10 +154,10 @@ class BrakingShield:
     def _rollout_from(self, state: Array) -> Certificate:
         """The braking rollout from a saved integration state (a new hold starts there), on the
         scratch data."""
-        m, s, dyn, packed = self.model, self._scratch, self.dynamics, self._packed
+        m, s = self.model, self._scratch
         mujoco.mj_setState(m, s, state, self._spec)
         mujoco.mj_forward(m, s)
-        min_V = kernels.min_distance(dyn.position(s), *packed)
+        min_V = self.clearance.min_distance(s)
         if min_V < MARGIN:
             return Certificate(False, min_V, 0.0, "violation")
         n_hold = self.hold_periods * self.n_steps
@@ -188,17 +181,19 @@ class BrakingShield:
         ``HOLD_FRACTION`` of the bounds) and the remaining joint travel 2‖q̇‖/k below
         ``SETTLE_TRAVEL`` — else None (keep braking). Settled, M q̈ = −k M q̇: what is left of the
         motion moves the point at most 2 ‖J‖ ‖q̇‖ / k, which V must cover. At rest
-        (‖q̇‖∞ ≤ ``rest_speed``) a saturated hold or too small a V ends the rollout uncertified."""
+        (‖q̇‖∞ ≤ ``rest_speed``) a saturated hold or too small a V ends the rollout uncertified.
+        For several barriers each must cover its own travel (``Clearance.settled_margin``)."""
         speed = math.sqrt(float(s.qvel @ s.qvel))
         if 2.0 * speed > SETTLE_TRAVEL * self.rate:
             return None
         at_rest = float(np.max(np.abs(s.qvel))) <= self.rest_speed
-        if np.any(raw < self._hold_lo) or np.any(raw > self._hold_hi):
+        lo, hi = self.box.at(s)
+        span = np.where(np.isfinite(hi - lo), hi - lo, 0.0)
+        shrink = (1.0 - HOLD_FRACTION) * span / 2.0
+        if np.any(raw < lo + shrink) or np.any(raw > hi - shrink):
             return Certificate(False, np.inf, 0.0, "hold") if at_rest else None
-        J = self.dynamics.jacobian(s)
-        travel = 2.0 * float(np.linalg.norm(J, 2)) * speed / self.rate
-        V = kernels.min_distance(self.dynamics.position(s), *self._packed)
-        if V < travel + MARGIN:
+        V = self.clearance.min_distance(s)
+        if self.clearance.settled_margin(s, speed, self.rate) < MARGIN:
             return Certificate(False, V, 0.0, "violation") if at_rest else None
         return Certificate(True, V, 0.0, "rest")
 
@@ -219,7 +214,7 @@ class BrakingShield:
         s = self._scratch
         mujoco.mj_step(self.model, s)
         mujoco.mj_kinematics(self.model, s)
-        return float(kernels.min_distance(self.dynamics.position(s), *self._packed))
+        return self.clearance.min_distance(s)
 
     def _next_is_certified(self, u: Array) -> bool:
         """u keeps V ≥ ε over the period and x_{k+1}(u) is certified."""

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from mjcbf.errors import InvalidParameterError
 from mjcbf.safety import kernels
 from mjcbf.safety.dynamics import PointState
+from mjcbf.safety.geometry import Geom
 from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
@@ -157,21 +158,29 @@ def barrier_rows(packed: PackedObstacles, s: PointState, tau_d: float) -> list[B
     return [BarrierRow(L=L[i], a=float(a[i]), h=float(h[i]), V=float(V[i])) for i in range(m)]
 
 
-Obstacle = Sphere | HalfSpace
+Obstacle = Sphere | HalfSpace | Geom
+_OBSTACLE_TYPES = (Sphere, HalfSpace, Geom)
 
 
 def check_obstacles(obstacles: Sequence[Obstacle]) -> tuple[Obstacle, ...]:
-    """A non-empty tuple of Sphere/HalfSpace, or an error naming what was given."""
-    if isinstance(obstacles, (Sphere, HalfSpace)):
+    """A non-empty tuple of Sphere/HalfSpace/Geom, or an error naming what was given."""
+    if isinstance(obstacles, _OBSTACLE_TYPES):
         return (obstacles,)
-    items = tuple(obstacles)
+    try:
+        items = tuple(obstacles)
+    except TypeError:
+        raise InvalidParameterError(
+            "obstacles must be mjcbf.Sphere, mjcbf.HalfSpace, mjcbf.Geom or a list of them, got "
+            f"{type(obstacles).__name__}"
+        ) from None
     if not items:
         raise InvalidParameterError(
-            "obstacles must hold at least one Sphere or HalfSpace, got none"
+            "obstacles must hold at least one Sphere, HalfSpace or Geom, got none"
         )
     for item in items:
-        if not isinstance(item, (Sphere, HalfSpace)):
+        if not isinstance(item, _OBSTACLE_TYPES):
             raise InvalidParameterError(
-                f"obstacles must be mjcbf.Sphere or mjcbf.HalfSpace, got {type(item).__name__}"
+                "obstacles must be mjcbf.Sphere, mjcbf.HalfSpace or mjcbf.Geom, got "
+                f"{type(item).__name__}"
             )
     return items

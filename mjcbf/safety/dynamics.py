@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.errors import UnknownNameError, UnsupportedModelError
+from mjcbf.errors import InvalidParameterError, UnknownNameError, UnsupportedModelError
 from mjcbf.safety import kernels
 
 Array = NDArray[np.float64]
@@ -44,6 +44,8 @@ class PointState(NamedTuple):
 
 def resolve_point(model: mujoco.MjModel, point: str) -> tuple[str, int]:
     """``("site", id)`` or ``("body", id)`` for a site or body name; else list the names."""
+    if not isinstance(point, str):  # mj_name2id would crash on anything else
+        raise InvalidParameterError(f"point must be a site or body name (str), got {point!r}")
     site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, point)
     if site >= 0:
         return "site", int(site)
@@ -59,15 +61,10 @@ def resolve_point(model: mujoco.MjModel, point: str) -> tuple[str, int]:
 
 
 def check_affine_actuators(model: mujoco.MjModel) -> None:
-    """Refuse actuators whose force is not affine in ctrl (activation, gain or force limits)."""
-    for j in range(model.njnt):
-        if model.jnt_actfrclimited[j]:
-            name = model.joint(j).name or f"#{j}"
-            raise UnsupportedModelError(
-                f"joint {name!r} limits the total actuator force on it (actuatorfrcrange); the "
-                "clamp makes the force non-affine in ctrl: remove actuatorfrcrange and limit "
-                "ctrl with ctrlrange instead"
-            )
+    """Refuse actuators whose force is not affine in ctrl (activation dynamics, non-fixed gains
+    or non-affine biases). Force limits are accepted: inside ``forcerange`` (and a joint's
+    ``actuatorfrcrange``) the force is affine in ctrl, and :class:`mjcbf.safety.bounds.CtrlBox`
+    keeps ctrl there."""
     for i in range(model.nu):
         name = model.actuator(i).name or f"#{i}"
         dyn = mujoco.mjtDyn(model.actuator_dyntype[i]).name
@@ -88,11 +85,6 @@ def check_affine_actuators(model: mujoco.MjModel) -> None:
             raise UnsupportedModelError(
                 f"actuator {name!r} has biastype {bias}; "
                 "only biastype 'none' or 'affine' keep the force affine in ctrl"
-            )
-        if model.actuator_forcelimited[i]:
-            raise UnsupportedModelError(
-                f"actuator {name!r} limits its force (forcerange); the clamp makes the force "
-                "non-affine in ctrl: remove forcerange and limit ctrl with ctrlrange instead"
             )
 
 
@@ -144,34 +136,48 @@ class ActuatorMap:
             np.multiply(self._moment.T, self.gain, out=self._B)
         return self._B
 
+    def bias_force(self, data: mujoco.MjData) -> Array:
+        """Each actuator's force at ctrl = 0, b0 + b1 length + b2 velocity [N or N m]. Shape (nu,).
+        Inside its forcerange an actuator's force is gain · ctrl + this."""
+        force = self.bias[:, 0] + self.bias[:, 1] * data.actuator_length
+        return np.asarray(force + self.bias[:, 2] * data.actuator_velocity)
+
+    def moment(self, data: mujoco.MjData) -> Array:
+        """The actuator moment (transmission Jacobian). Shape (nu, nv). Valid after
+        ``mj_forward``."""
+        if not self.constant:
+            actuator_moment(self.model, data, self._moment)
+        return self._moment
+
     def c_act(self, data: mujoco.MjData) -> Array:
         """The part of qfrc_actuator that does not depend on ctrl [N m]: bias forces mapped to
         joints, momentᵀ (b0 + b1 length + b2 velocity), plus ``qfrc_gravcomp`` on joints with
         ``actuatorgravcomp`` (MuJoCo applies that compensation through the actuators)."""
-        force = self.bias[:, 0] + self.bias[:, 1] * data.actuator_length
-        force = force + self.bias[:, 2] * data.actuator_velocity
-        if not self.constant:
-            actuator_moment(self.model, data, self._moment)
-        return np.asarray(self._moment.T @ force + self.gravcomp * data.qfrc_gravcomp)
+        force = self.bias_force(data)
+        return np.asarray(self.moment(data).T @ force + self.gravcomp * data.qfrc_gravcomp)
+
+    def nonctrl_forces(self, data: mujoco.MjData, out: Array) -> Array:
+        """c of ``M q̈ = B u + c`` into ``out`` [N m], shape (nv,): every generalized force that
+        is not proportional to ctrl, c = qfrc_smooth − qfrc_actuator + c_act (the one place c is
+        computed; valid after ``mj_forward``)."""
+        np.subtract(data.qfrc_smooth, data.qfrc_actuator, out=out)
+        if self.has_bias:
+            out += self.c_act(data)
+        return out
 
 
-class PointDynamics:
-    """p, ṗ, J̇q̇, J M⁻¹ B and J M⁻¹ c at a site or body, from ``mj_jacSite``/``mj_jacBody``,
-    ``mj_jacDot`` and ``mj_solveM``. Buffers are allocated once; call after ``mj_forward``.
+class AffineDynamics:
+    """``M q̈ = B u + c``: M⁻¹B and M⁻¹c by one ``mj_solveM`` into a reused buffer (the one owner
+    of c, through :meth:`ActuatorMap.nonctrl_forces`). Call after ``mj_forward``.
 
     Args:
-        model: The MuJoCo model.
-        point: Name of a site or a body (a body's point is its frame origin, ``xpos``).
+        model: The MuJoCo model; its actuators must be affine in ctrl (refused otherwise).
     """
 
-    def __init__(self, model: mujoco.MjModel, point: str) -> None:
+    def __init__(self, model: mujoco.MjModel) -> None:
         self.model = model
-        self.kind, self.id = resolve_point(model, point)
-        self.body = int(model.site_bodyid[self.id]) if self.kind == "site" else self.id
         self.actuators = ActuatorMap(model)
         nv, nu = model.nv, model.nu
-        self.jacs = np.zeros((6, nv))  # rows: J, then J̇ (mj_jacDot)
-        self._jacp, self._jacdot = self.jacs[:3], self.jacs[3:]
         self._rhs = np.zeros((nu + 1, nv))  # rows: Bᵀ (set once when B is constant), then c
         self._rhs[:nu] = (
             self.actuators.B(mujoco.MjData(model)).T if self.actuators.constant else 0.0
@@ -183,8 +189,37 @@ class PointDynamics:
     def __setstate__(self, state: dict[str, object]) -> None:
         """After unpickling: the row buffers are views again (pickle copies them apart)."""
         self.__dict__.update(state)
-        self._jacp, self._jacdot = self.jacs[:3], self.jacs[3:]
         self._c = self._rhs[self._nu]
+
+    def solve(self, data: mujoco.MjData) -> Array:
+        """M⁻¹ [Bᵀ; cᵀ] as rows ((M⁻¹B)ᵀ, then (M⁻¹c)ᵀ) at the current state. Shape (nu + 1, nv)."""
+        if not self.actuators.constant:
+            self._rhs[: self._nu] = self.actuators.B(data).T
+        self.actuators.nonctrl_forces(data, self._c)
+        mujoco.mj_solveM(self.model, data, self.sol, self._rhs)
+        return self.sol
+
+
+class PointDynamics(AffineDynamics):
+    """p, ṗ, J̇q̇, J M⁻¹ B and J M⁻¹ c at a site or body, from ``mj_jacSite``/``mj_jacBody``,
+    ``mj_jacDot`` and ``mj_solveM``. Buffers are allocated once; call after ``mj_forward``.
+
+    Args:
+        model: The MuJoCo model.
+        point: Name of a site or a body (a body's point is its frame origin, ``xpos``).
+    """
+
+    def __init__(self, model: mujoco.MjModel, point: str) -> None:
+        self.kind, self.id = resolve_point(model, point)
+        self.body = int(model.site_bodyid[self.id]) if self.kind == "site" else self.id
+        super().__init__(model)
+        self.jacs = np.zeros((6, model.nv))  # rows: J, then J̇ (mj_jacDot)
+        self._jacp, self._jacdot = self.jacs[:3], self.jacs[3:]
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        """After unpickling: the row buffers are views again (pickle copies them apart)."""
+        super().__setstate__(state)
+        self._jacp, self._jacdot = self.jacs[:3], self.jacs[3:]
 
     def position(self, data: mujoco.MjData) -> Array:
         """p [m] as MuJoCo last computed it (after ``mj_kinematics``). Shape (3,)."""
@@ -202,7 +237,7 @@ class PointDynamics:
         """Run the MuJoCo queries into the reused buffers ``jacs`` (J, J̇) and ``sol``
         (M⁻¹[Bᵀ; cᵀ]); return p [m] (a view). Valid after ``mj_forward``. The filter's hot path:
         the calls are written out rather than through ``position``/``jacobian``."""
-        m, nu, rhs = self.model, self._nu, self._rhs
+        m = self.model
         if self.kind == "site":
             p = data.site_xpos[self.id]
             mujoco.mj_jacSite(m, data, self._jacp, None, self.id)
@@ -210,12 +245,7 @@ class PointDynamics:
             p = data.xpos[self.id]
             mujoco.mj_jacBody(m, data, self._jacp, None, self.id)
         mujoco.mj_jacDot(m, data, self._jacdot, None, p, self.body)
-        if not self.actuators.constant:
-            rhs[:nu] = self.actuators.B(data).T
-        np.subtract(data.qfrc_smooth, data.qfrc_actuator, out=self._c)
-        if self.actuators.has_bias:
-            self._c += self.actuators.c_act(data)
-        mujoco.mj_solveM(m, data, self.sol, rhs)
+        self.solve(data)
         return p
 
     def evaluate(self, data: mujoco.MjData) -> PointState:

@@ -15,12 +15,29 @@ from mjcbf.safety import kernels
 from mjcbf.safety.backup import BrakingShield, Certificate
 from mjcbf.safety.barriers import (
     BarrierRow,
+    HalfSpace,
     Obstacle,
+    Sphere,
     barrier_rows,
     check_obstacles,
-    pack_obstacles,
 )
-from mjcbf.safety.dynamics import PointDynamics
+from mjcbf.safety.bounds import Bounds, CtrlBox, resolve_ctrl_bounds
+from mjcbf.safety.dynamics import AffineDynamics, PointDynamics
+from mjcbf.safety.geometry import (
+    Clearance,
+    Constraint,
+    Geom,
+    GeomPairs,
+    GeomSpheres,
+    JointLimits,
+    PointGeoms,
+    PointObstacles,
+    Robot,
+    check_measurable,
+    geom_id,
+    resolve_robot,
+    self_collision_pairs,
+)
 from mjcbf.safety.qp import (
     QP,
     DaqpQP,
@@ -37,9 +54,6 @@ from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
 Alpha = float | Callable[[float], float]
-Bounds = (
-    str | tuple[Sequence[float] | NDArray[np.float64], Sequence[float] | NDArray[np.float64]] | None
-)
 MultiRowSolver = DaqpQP | OsqpQP | QpsolversQP
 DISCRETIZATIONS = ("continuous", "sampled")
 BACKUPS = ("auto", "brake", "none")
@@ -98,38 +112,6 @@ class LinearAlpha:
         return self.gain * h
 
 
-def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, Array] | None:
-    """Resolve ``bounds``: "auto" = the model's ctrlrange where ctrl is limited, None = unbounded,
-    or explicit (lo, hi) [ctrl units]."""
-    nu = model.nu
-    if bounds is None:
-        return None
-    if isinstance(bounds, str):
-        if bounds != "auto":
-            raise InvalidParameterError(
-                f"ctrl_bounds must be 'auto', None or (lo, hi), got {bounds!r}"
-            )
-        limited = model.actuator_ctrllimited.astype(bool)
-        if not np.any(limited):
-            return None
-        lo = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
-        hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
-        return lo.astype(np.float64), hi.astype(np.float64)
-    lo = np.asarray(bounds[0], dtype=np.float64).reshape(-1)
-    hi = np.asarray(bounds[1], dtype=np.float64).reshape(-1)
-    if (
-        lo.shape != (nu,)
-        or hi.shape != (nu,)
-        or np.any(lo > hi)
-        or np.any(np.isnan(lo))
-        or np.any(np.isnan(hi))
-    ):
-        raise InvalidParameterError(
-            f"ctrl_bounds must be two arrays of shape ({nu},) with lo <= hi, got {bounds!r}"
-        )
-    return lo, hi
-
-
 class CBFFilter:
     """Minimally change a nominal ctrl so that a point of the robot stays out of every obstacle.
 
@@ -140,9 +122,13 @@ class CBFFilter:
     OSQP (one problem, updated and warm-started) or with any solver qpsolvers knows.
 
     Args:
-        model: MuJoCo model; its actuators must be affine in ctrl (refused otherwise).
-        obstacles: Sphere and HalfSpace keep-out regions.
-        point: Site or body whose position p is kept out.
+        model: MuJoCo model; its actuators must be affine in ctrl (refused otherwise; force
+            limits are kept by the ctrl box of ``mjcbf.safety.bounds``).
+        obstacles: Sphere, HalfSpace and Geom (a geom of the model, followed as it moves)
+            keep-out regions.
+        point: Site or body whose position p is kept out (default "end_effector"); or
+        robot: the robot's geoms, ``mjcbf.Subtree("body")`` or a list of geom names: every one of
+            them is kept out of every obstacle (``mjcbf.safety.geometry``). Not both.
         time_headway: τ_d of Eq. 8 [s] (1.8 in the paper).
         alpha: Gain γ of α(h̃) = γ h̃ [1/s], or an extended class-K callable.
         ctrl_bounds: "auto" (the model's ctrlrange where limited), None, or (lo, hi).
@@ -156,13 +142,15 @@ class CBFFilter:
             is "sampled" and ctrl is bounded: the answer is moved towards a braking controller
             whenever the state it leads to could not be braked to rest safely), "brake" (the
             shield whenever "sampled"), or "none".
+        self_collision: Also keep the robot's geoms apart, the pairs MuJoCo would collide.
+        joint_limits: Also keep every limited hinge and slide joint inside its range.
     """
 
     def __init__(
         self,
         model: mujoco.MjModel,
         obstacles: Sequence[Obstacle] | Obstacle,
-        point: str = "end_effector",
+        point: str | None = None,
         time_headway: float = 1.8,
         alpha: Alpha = 1.0,
         ctrl_bounds: Bounds = "auto",
@@ -170,13 +158,31 @@ class CBFFilter:
         discretization: str = "continuous",
         period_steps: int = 1,
         backup: str = "auto",
+        *,
+        robot: Robot | None = None,
+        self_collision: bool = False,
+        joint_limits: bool = False,
     ) -> None:
         self.model = model
         self.obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
         self.tau_d = tau_d = positive("time_headway", time_headway, "[s]")
         self.alpha = _alpha_function(alpha)
-        self.dynamics = PointDynamics(model, point)
+        if robot is not None and point is not None:
+            raise InvalidParameterError(
+                f"give point= (one site or body) or robot= (geoms), not both; got point={point!r} "
+                f"and robot={robot!r}"
+            )
+        self.dynamics: AffineDynamics = (
+            PointDynamics(model, "end_effector" if point is None else point)
+            if robot is None
+            else AffineDynamics(model)
+        )
+        self.clearance = Clearance(
+            model,
+            _constraints(model, self.dynamics, self.obstacles, robot, self_collision, joint_limits),
+        )
         self.bounds = resolve_ctrl_bounds(model, ctrl_bounds)
+        self.box = CtrlBox(model, self.dynamics.actuators, self.bounds)
         self.nu = model.nu
         if discretization not in DISCRETIZATIONS:
             raise InvalidParameterError(
@@ -199,32 +205,33 @@ class CBFFilter:
             )
         self.period = float(model.opt.timestep) * int(period_steps)  # T [s]
         self._prediction = (
-            OnePeriodPrediction(model, self.dynamics, self.obstacles, tau_d, int(period_steps))
+            OnePeriodPrediction(model, self.clearance, tau_d, int(period_steps))
             if discretization == "sampled"
             else None
         )
         use_shield = discretization == "sampled" and (
-            backup == "brake" or (backup == "auto" and self.bounds is not None)
+            backup == "brake" or (backup == "auto" and self.box.bounded)
         )
-        unbounded = (np.full(self.nu, -np.inf), np.full(self.nu, np.inf))
         self.shield = (
-            BrakingShield(
-                model,
-                self.dynamics,
-                self.obstacles,
-                self.bounds if self.bounds is not None else unbounded,
-                int(period_steps),
-            )
+            BrakingShield(model, self.dynamics, self.clearance, self.box, int(period_steps))
             if use_shield
             else None
         )
-        m = len(self.obstacles)
+        # the paper's case: a point against Sphere/HalfSpace only, a fixed box (compiled paths)
+        point_only = self.clearance.point_only
+        self._point_only = point_only is not None and not (self.box.moves or self.box.has_rows)
+        m = self.clearance.size
         self._auto_solver = solver == "auto"
         self._full_solver: OsqpQP | None = None
-        self._packed = pack_obstacles(self.obstacles)
+        self._packed = point_only.packed if point_only is not None else None
         # γ of a linear α(h̃) = γ h̃ for the compiled paths (continuous rows, solver "auto"):
         # one row solved in the kernel, or several rows from the kernel; None: the general path
-        compiled = self._auto_solver and discretization == "continuous" and not callable(alpha)
+        compiled = (
+            self._auto_solver
+            and discretization == "continuous"
+            and not callable(alpha)
+            and self._point_only
+        )
         gain = float(alpha) if compiled else None  # type: ignore[arg-type]
         self._gain = gain if m == 1 else None
         self._rows_gain = gain if m > 1 else None
@@ -236,7 +243,7 @@ class CBFFilter:
         if solver == "auto":
             self._qp_solver = DaqpQP(self.nu)
         elif solver == "osqp":
-            self._qp_solver = OsqpQP(self.nu, m, self.bounds is not None)
+            self._qp_solver = OsqpQP(self.nu, m + self.box.rows_count, self.box.bounded)
         else:
             self._qp_solver = QpsolversQP(solver)
 
@@ -257,35 +264,77 @@ class CBFFilter:
         return self.shield.certify(data)
 
     def rows(self, data: mujoco.MjData) -> list[BarrierRow]:
-        """The barrier rows (L, a, h̃, V) at the current state (valid after ``mj_forward``)."""
-        return barrier_rows(self._packed, self.dynamics.evaluate(data), self.tau_d)
+        """The barrier rows (L, a, h̃, V) at the current state (valid after ``mj_forward``): one
+        per barrier (``self.clearance.names``)."""
+        if self._packed is not None:
+            return barrier_rows(self._packed, self.dynamics.evaluate(data), self.tau_d)  # type: ignore[attr-defined]
+        L, a, h, V = self.clearance.rows(data, self.dynamics.solve(data), self.tau_d)
+        return [
+            BarrierRow(L=L[i], a=float(a[i]), h=float(h[i]), V=float(V[i])) for i in range(V.size)
+        ]
+
+    def _headways(self, data: mujoco.MjData) -> tuple[Array, Array]:
+        """(h̃, V) of every barrier at the current state, without the rows' L and a."""
+        if self._packed is not None:
+            rows = self.rows(data)
+            return np.array([r.h for r in rows]), np.array([r.V for r in rows])
+        h, V = np.zeros(self.clearance.size), np.zeros(self.clearance.size)
+        self.clearance.headways(data, self.tau_d, h, V, True)
+        return h, V
 
     def build_qp(
         self,
         data: mujoco.MjData,
         u_nominal: Array,
         u_ref: Array | None = None,
-        rows: list[BarrierRow] | None = None,
-    ) -> tuple[QP, list[BarrierRow]]:
-        """Eq. 15 at the current state, as values (nothing is solved).
+        headways: tuple[Array, Array] | None = None,
+    ) -> tuple[QP, tuple[Array, Array]]:
+        """Eq. 15 at the current state, as values (nothing is solved); also (h̃, V) at the state.
 
-        Continuous: one row per obstacle. Sampled: the h̃ rows first (one per obstacle), then the
+        Continuous: one row per barrier. Sampled: the h̃ rows first (one per barrier), then the
         V rows of every physics step of the period (see ``mjcbf.safety.sampled``), all linearized
-        at ``u_ref`` (default: û clipped to the bounds). ``rows``: the barrier rows at this state
+        at ``u_ref`` (default: û clipped to the box). Rows of the joints' ``actuatorfrcrange``
+        follow the first block (``mjcbf.safety.bounds``). ``headways``: (h̃, V) at this state
         when already computed (they do not depend on u).
         """
-        rows = self.rows(data) if rows is None else rows
-        lo, hi = self.bounds if self.bounds is not None else (None, None)
+        lo, hi = self._box_at(data)
         if self._prediction is None:  # dh̃/dt + α(h̃) ≥ 0 (Eq. 6 with Eqs. 12-13)
+            rows = self.rows(data)
             L = np.array([row.L for row in rows])
             b = np.array([-(row.a + self.alpha(row.h)) for row in rows])
-            return build_qp(u_nominal, L, b, lo, hi), rows
-        u_ref = self._clip(u_nominal) if u_ref is None else u_ref
-        pred = self._prediction.linearize(data, u_ref)
-        target = np.array([row.h - self.period * self.alpha(row.h) for row in rows])
+            h, V = np.array([r.h for r in rows]), np.array([r.V for r in rows])
+            return build_qp(u_nominal, *self._with_coupling(data, L, b), lo, hi), (h, V)
+        h, V = self._headways(data) if headways is None else headways
+        u_ref = self._clip(u_nominal, lo, hi) if u_ref is None else u_ref
+        pred = self._prediction.linearize(data, u_ref, hi)
+        target = np.array([hk - self.period * self.alpha(hk) for hk in h.tolist()])
         L = np.vstack([pred.dh_du, pred.dV_du])
         b = np.concatenate([target - pred.h, -pred.V]) + LINEARIZATION_MARGIN + L @ u_ref
-        return build_qp(u_nominal, L, b, lo, hi), rows
+        m = h.size
+        L_h, L_V, b_h, b_V = L[:m], L[m:], b[:m], b[m:]
+        if self._packed is None and lo is not None and hi is not None:
+            L_V, b_V = _drop_slack_rows(L_V, b_V, lo, hi)  # rows that hold for every u in the box
+        L_h, b_h = self._with_coupling(data, L_h, b_h)
+        return build_qp(u_nominal, np.vstack([L_h, L_V]), np.concatenate([b_h, b_V]), lo, hi), (
+            h,
+            V,
+        )
+
+    def _with_coupling(self, data: mujoco.MjData, L: Array, b: Array) -> tuple[Array, Array]:
+        """The rows with the joints' ``actuatorfrcrange`` rows appended."""
+        if not self.box.has_rows:
+            return L, b
+        A, b_c = self.box.rows(data)
+        return np.vstack([L, A]), np.concatenate([b, b_c])
+
+    def _box_at(self, data: mujoco.MjData) -> tuple[Array | None, Array | None]:
+        """The QP's bounds at this state (None, None when unbounded)."""
+        if not self.box.bounded:
+            return None, None
+        if not self.box.moves:
+            assert self.bounds is not None
+            return self.bounds
+        return self.box.at(data)
 
     def filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
         """The safe ctrl closest to ``u_nominal``; ``data`` must be current (``mj_forward``)."""
@@ -302,16 +351,18 @@ class CBFFilter:
             return self._filter_rows(data, u_hat, self._rows_gain)
         # Sampled-data rows are linearized where the answer is expected: at the previous answer
         # (the filter's answer moves little between control periods), else at û clipped.
-        u_ref = self._clip(u_hat) if self._last_u is None else self._last_u
-        qp, rows = self.build_qp(data, u_hat, u_ref)
+        lo, hi = self._box_at(data)
+        u_ref = self._clip(u_hat if self._last_u is None else self._last_u, lo, hi)
+        qp, headways = self.build_qp(data, u_hat, u_ref)
         solution = self._solve(qp)
         if self._prediction is not None and np.max(np.abs(solution.u - u_ref)) > _RELINEARIZE:
             # The one-period map is affine in u only to first order: re-linearize once at the
             # answer, so that what remains is quadratic in the (small) change of the answer.
-            qp, rows = self.build_qp(data, u_hat, solution.u, rows)
+            qp, headways = self.build_qp(data, u_hat, solution.u, headways)
             solution = self._solve(qp)
         self._last_u = solution.u if self._prediction is not None else None
-        result = _result(u_hat, solution, min(r.h for r in rows), min(r.V for r in rows))
+        h, V = headways
+        result = _result(u_hat, solution, float(np.min(h)), float(np.min(V)))
         return result if self.shield is None else self._shielded(data, u_hat, result)
 
     def _shielded(self, data: mujoco.MjData, u_hat: Array, result: FilterResult) -> FilterResult:
@@ -335,6 +386,7 @@ class CBFFilter:
     def _filter_one_row(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
         """The hot path: MuJoCo queries, then one compiled kernel for the row and projection."""
         dyn = self.dynamics
+        assert isinstance(dyn, PointDynamics) and self._packed is not None
         p = dyn.prepare(data)
         u = np.empty(self.nu)
         code, slack, correction, h, V = kernels.filter_one_row(
@@ -358,7 +410,8 @@ class CBFFilter:
 
     def _filter_rows(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
         """Several obstacles: the rows from one compiled kernel, then the QP."""
-        dyn, m = self.dynamics, len(self.obstacles)
+        dyn, m = self.dynamics, self.clearance.size
+        assert isinstance(dyn, PointDynamics) and self._packed is not None
         p = dyn.prepare(data)
         L, b, h, V = np.empty((m, self.nu)), np.empty(m), np.empty(m), np.empty(m)
         kernels.cbf_rows(
@@ -368,14 +421,15 @@ class CBFFilter:
         solution = self._solve_rows(QP(u_nominal=u_hat, L=L, b=b, lo=lo, hi=hi), self._qp_solver)
         return _result(u_hat, solution, float(h.min()), float(V.min()))
 
-    def _clip(self, u: Array) -> Array:
-        """u clipped to the ctrl bounds (u itself when unbounded)."""
-        return u if self.bounds is None else np.clip(u, *self.bounds)
+    @staticmethod
+    def _clip(u: Array, lo: Array | None, hi: Array | None) -> Array:
+        """u clipped to the box (u itself when unbounded)."""
+        return u if lo is None or hi is None else np.clip(u, lo, hi)
 
     def _solve(self, qp: QP) -> Solution:
         """Solve with the primary rows (one per obstacle) first; add the others only when the
         answer misses them: an answer of the relaxed problem that meets every row is optimal."""
-        m = len(self.obstacles)
+        m = self.clearance.size + self.box.rows_count
         primary = qp._replace(L=qp.L[:m], b=qp.b[:m])
         solution = self._solve_rows(primary, self._qp_solver)
         if qp.b.size == m or row_slack(qp, solution.u) <= 0.0:
@@ -383,7 +437,7 @@ class CBFFilter:
         if not isinstance(self._qp_solver, OsqpQP):  # shape-agnostic solvers
             return self._solve_rows(qp, self._qp_solver)
         if self._full_solver is None:
-            self._full_solver = OsqpQP(self.nu, qp.b.size, self.bounds is not None)
+            self._full_solver = OsqpQP(self.nu, qp.b.size, self.box.bounded)
         return self._solve_rows(qp, self._full_solver)
 
     def _solve_rows(self, qp: QP, solver: MultiRowSolver) -> Solution:
@@ -420,3 +474,70 @@ def _nominal_is_safe(qp: QP) -> bool:
     if qp.lo is None or qp.hi is None:
         return True
     return bool(np.all((qp.u_nominal >= qp.lo) & (qp.u_nominal <= qp.hi)))
+
+
+def _drop_slack_rows(L: Array, b: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
+    """The rows ``L u ≥ b`` that some u in the box [lo, hi] can miss; a row that holds at the box's
+    worst corner (min over the box of L u ≥ b) cannot be active, so dropping it leaves the
+    answer unchanged (the exact pair cutoff of the sampled-data condition)."""
+    worst = np.minimum(L * lo, L * hi).sum(axis=1)
+    keep = ~(worst >= b)
+    return L[keep], b[keep]
+
+
+def _constraints(
+    model: mujoco.MjModel,
+    dynamics: AffineDynamics,
+    obstacles: Sequence[Obstacle],
+    robot: Robot | None,
+    self_collision: bool,
+    joint_limits: bool,
+) -> list[Constraint]:
+    """The barriers of a filter: the robot (a point or geoms) against every obstacle, the robot
+    against itself, the joint limits. Bad combinations are refused before anything is built."""
+    geoms = [o for o in obstacles if isinstance(o, Geom)]
+    spheres = [o for o in obstacles if isinstance(o, Sphere)]
+    planes = [o for o in obstacles if isinstance(o, HalfSpace)]
+    obstacle_ids = [geom_id(model, g.name, "obstacle") for g in geoms]
+    for gid in obstacle_ids:
+        check_measurable(model, gid, "obstacle")
+    constraints: list[Constraint] = []
+    if robot is None:
+        assert isinstance(dynamics, PointDynamics)
+        if self_collision:
+            raise InvalidParameterError(
+                "self_collision=True needs robot= (the robot's geoms), not a single point"
+            )
+        if spheres or planes:
+            constraints.append(PointObstacles(model, dynamics, [*spheres, *planes]))
+        if obstacle_ids:
+            constraints.append(PointGeoms(model, dynamics, obstacle_ids))
+    else:
+        robot_ids = resolve_robot(model, robot)
+        for name, gid in zip((g.name for g in geoms), obstacle_ids, strict=True):
+            if gid in robot_ids:
+                raise InvalidParameterError(
+                    f"geom {name!r} is both a robot geom and an obstacle; remove it from one"
+                )
+        if planes or any(len(s.center) != 3 for s in spheres):
+            raise InvalidParameterError(
+                "with robot=, obstacles must be mjcbf.Geom or 3-D mjcbf.Sphere; give a "
+                "HalfSpace as a plane geom of the model (mjcbf.Geom) and a disc as a 3-D Sphere "
+                "or a cylinder geom"
+            )
+        if spheres:
+            constraints.append(GeomSpheres(model, robot_ids, spheres))
+        if obstacle_ids:
+            pairs = [(r, o) for r in robot_ids for o in obstacle_ids]
+            constraints.append(GeomPairs(model, pairs))
+        if self_collision:
+            pairs = list(self_collision_pairs(model, robot_ids))
+            if not pairs:
+                raise InvalidParameterError(
+                    "self_collision=True, but MuJoCo's collision filter admits no pair of the "
+                    "robot's geoms (contype/conaffinity, parent-child, <exclude>)"
+                )
+            constraints.append(GeomPairs(model, pairs))
+    if joint_limits:
+        constraints.append(JointLimits(model))
+    return constraints

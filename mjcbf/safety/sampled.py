@@ -18,16 +18,13 @@ the same shape as the continuous-time rows. ε_lin covers what the linearization
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.safety import kernels
-from mjcbf.safety.barriers import Obstacle, pack_obstacles
-from mjcbf.safety.dynamics import PointDynamics
+from mjcbf.safety.geometry import Clearance
 
 Array = NDArray[np.float64]
 FD_STEP = 1e-6  # finite-difference step in ctrl, relative to the ctrl range (or 1 if unlimited)
@@ -41,9 +38,9 @@ class Prediction(NamedTuple):
     """The next control period, affine in u around ``u_ref``.
 
     Attributes:
-        h: h̃ of each obstacle at the end of the period, at u_ref [m]. Shape (m,).
+        h: h̃ of each barrier at the end of the period, at u_ref [m]. Shape (m,).
         dh_du: ∂h/∂u. Shape (m, nu).
-        V: V of each obstacle after each physics step, at u_ref [m]. Shape (N·m,), step-major.
+        V: V of each barrier after each physics step, at u_ref [m]. Shape (N·m,), step-major.
         dV_du: ∂V/∂u. Shape (N·m, nu).
     """
 
@@ -58,21 +55,15 @@ class OnePeriodPrediction:
 
     Args:
         model: The MuJoCo model (its integrator and timestep are the ones predicted).
-        dynamics: The point whose h̃ and V are predicted.
-        obstacles: The keep-out regions.
+        clearance: The barriers whose h̃ and V are predicted (``mjcbf.safety.geometry``).
         tau_d: Time headway [s].
         n_steps: Physics steps per control period N.
     """
 
     def __init__(
-        self,
-        model: mujoco.MjModel,
-        dynamics: PointDynamics,
-        obstacles: Sequence[Obstacle],
-        tau_d: float,
-        n_steps: int,
+        self, model: mujoco.MjModel, clearance: Clearance, tau_d: float, n_steps: int
     ) -> None:
-        self.model, self.dynamics, self.obstacles = model, dynamics, tuple(obstacles)
+        self.model, self.clearance = model, clearance
         self.tau_d, self.n_steps = tau_d, int(n_steps)
         self._scratch = mujoco.MjData(model)
         self._spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)  # everything mj_step reads
@@ -81,37 +72,35 @@ class OnePeriodPrediction:
         span = np.where(limited, np.diff(model.actuator_ctrlrange, axis=1)[:, 0], 1.0)
         self._eps = FD_STEP * np.where(span > 0.0, span, 1.0)
         self._hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
-        self._packed = pack_obstacles(self.obstacles)
-        self._zero = np.zeros(3)  # velocity placeholder: only V is read after inner steps
 
     def _simulate(self, u: Array) -> tuple[Array, Array]:
         """(h̃ at the period's end (m,), V after each physics step (N·m,)) from the state saved
         by ``linearize``, with ctrl u held."""
-        m, s, packed, still = self.model, self._scratch, self._packed, self._zero
+        m, s, clearance = self.model, self._scratch, self.clearance
         mujoco.mj_setState(m, s, self._state, self._spec)
         s.ctrl[:] = u
-        n_obs = packed.kinds.shape[0]
+        n_obs = clearance.size
         h, V = np.zeros(n_obs), np.zeros(self.n_steps * n_obs)
         last = self.n_steps - 1
         for j in range(self.n_steps):
             mujoco.mj_step(m, s)
             mujoco.mj_kinematics(m, s)
-            v = still  # only V is read after the inner steps
-            if j == last:  # h̃ needs ṗ = J q̇ at the period's end
+            if j == last:  # h̃ needs V̇ at the period's end (only V is read after inner steps)
                 mujoco.mj_comPos(m, s)
-                v = self.dynamics.jacobian(s) @ s.qvel
             out = V[j * n_obs : (j + 1) * n_obs]
-            kernels.headways(self.dynamics.position(s), v, *packed, self.tau_d, h, out)
+            clearance.headways(s, self.tau_d, h, out, j == last)
         return h, V
 
-    def linearize(self, data: mujoco.MjData, u_ref: Array) -> Prediction:
-        """The prediction at ``u_ref`` and its one-sided finite-difference derivative in u."""
+    def linearize(self, data: mujoco.MjData, u_ref: Array, hi: Array | None = None) -> Prediction:
+        """The prediction at ``u_ref`` and its one-sided finite-difference derivative in u (a
+        step up, or down where it would pass ``hi``, default the ctrlrange)."""
         mujoco.mj_getState(self.model, data, self._state, self._spec)
         h0, V0 = self._simulate(u_ref)
+        hi = self._hi if hi is None else hi
         nu = self.model.nu
         dh, dV = np.zeros((h0.size, nu)), np.zeros((V0.size, nu))
         for i in range(nu):
-            step = self._eps[i] if u_ref[i] + self._eps[i] <= self._hi[i] else -self._eps[i]
+            step = self._eps[i] if u_ref[i] + self._eps[i] <= hi[i] else -self._eps[i]
             u = u_ref.copy()
             u[i] += step
             h, V = self._simulate(u)

@@ -14,7 +14,9 @@ from numpy.typing import NDArray
 from mjcbf.errors import InvalidActionError, UnsupportedModelError
 from mjcbf.safety.backup import Certificate
 from mjcbf.safety.barriers import Obstacle
-from mjcbf.safety.filter import Alpha, Bounds, CBFFilter, FilterResult, resolve_ctrl_bounds
+from mjcbf.safety.bounds import Bounds, resolve_ctrl_bounds
+from mjcbf.safety.filter import Alpha, CBFFilter, FilterResult
+from mjcbf.safety.geometry import Robot
 from mjcbf.safety.monitor import SafetyMonitor
 
 Array = NDArray[np.float64]
@@ -32,8 +34,9 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
 
     Args:
         env: A Gymnasium env whose ``unwrapped`` has MuJoCo ``model`` and ``data``, Box actions.
-        obstacles: Sphere/HalfSpace keep-out regions.
+        obstacles: Sphere/HalfSpace/Geom keep-out regions.
         point, time_headway, alpha, ctrl_bounds, solver: as for :class:`CBFFilter`.
+        robot, self_collision, joint_limits: as for :class:`CBFFilter` (the whole body).
         discretization: "sampled" (default: the condition on MuJoCo's prediction of the next
             control period, the env's ``frame_skip`` physics steps) or "continuous" (the paper's
             condition at the sample only, which lets h̃ drift between samples).
@@ -46,13 +49,17 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         self,
         env: gym.Env[Any, Any],
         obstacles: Sequence[Obstacle] | Obstacle,
-        point: str = "end_effector",
+        point: str | None = None,
         time_headway: float = 1.8,
         alpha: Alpha = 1.0,
         ctrl_bounds: Bounds = "auto",
         solver: str = "auto",
         discretization: str = "sampled",
         backup: str = "auto",
+        *,
+        robot: Robot | None = None,
+        self_collision: bool = False,
+        joint_limits: bool = False,
     ) -> None:
         if not isinstance(env.action_space, spaces.Box):
             raise TypeError(
@@ -87,8 +94,18 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             discretization=discretization,
             period_steps=int(getattr(base, "frame_skip", 1)),
             backup=backup,
+            robot=robot,
+            self_collision=self_collision,
+            joint_limits=joint_limits,
         )
-        self.monitor = SafetyMonitor(model, self.cbf.obstacles, point)
+        self.monitor = SafetyMonitor(
+            model,
+            self.cbf.obstacles,
+            point,
+            robot=robot,
+            self_collision=self_collision,
+            joint_limits=joint_limits,
+        )
         self.last_result: FilterResult | None = None
         self._step_min_V = np.inf
         self._watching = False  # True once V is measured after every physics step

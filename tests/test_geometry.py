@@ -1,0 +1,309 @@
+"""Whole-body barriers: rows of every geom pair by finite differences, bad input, mocap moves."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from mjcbf import CBFFilter, Geom, HalfSpace, Sphere, Subtree
+from mjcbf.errors import InvalidParameterError, UnknownNameError, UnsupportedModelError
+from mjcbf.safety.geometry import Clearance, GeomPairs, self_collision_pairs
+
+# A 3-DoF spatial arm of capsules (motors, gravity, damping) and one obstacle of every type MuJoCo
+# measures; the "slider" box rides a slide joint, so the physics moves it like the robot.
+_ARM = """
+<mujoco>
+  <compiler angle="radian"/>
+  <!-- ccd_tolerance: the convex solver (ellipsoid, mesh pairs) as precise as the test needs -->
+  <option timestep="0.002" gravity="0 0 -9.81" ccd_tolerance="1e-11">
+    <flag contact="disable"/>
+  </option>
+  <asset><mesh name="tetra" vertex="0 0 0  0.2 0 0  0 0.2 0  0 0 0.2"/></asset>
+  <worldbody>
+    <body name="link1" pos="0 0 0.2">
+      <joint name="j1" axis="0 0 1" damping="0.1" range="-3 3"/>
+      <geom name="g1" type="capsule" fromto="0 0 0 0 0 0.3" size="0.05"/>
+      <body name="link2" pos="0 0 0.3">
+        <joint name="j2" axis="0 1 0" damping="0.1" range="-2 2"/>
+        <geom name="g2" type="capsule" fromto="0 0 0 0.4 0 0" size="0.04"/>
+        <body name="link3" pos="0.4 0 0">
+          <joint name="j3" axis="0 1 0" damping="0.1" range="-2.5 2.5"/>
+          <geom name="g3" type="box" size="0.15 0.03 0.02" pos="0.15 0 0"/>
+          <site name="tip" pos="0.3 0 0"/>
+        </body>
+      </body>
+    </body>
+    <body name="obstacles" mocap="true" pos="0 0 0">
+      <geom name="o_sphere" type="sphere" size="0.1" pos="0.7 0.3 0.6" contype="0" conaffinity="0"/>
+      <geom name="o_capsule" type="capsule" size="0.05 0.2" pos="0.2 -0.6 0.5"
+            euler="0.3 0.2 0.1" contype="0" conaffinity="0"/>
+      <geom name="o_box" type="box" size="0.1 0.15 0.05" pos="0.8 -0.2 0.3"
+            euler="0.2 0.4 0.3" contype="0" conaffinity="0"/>
+      <geom name="o_cylinder" type="cylinder" size="0.08 0.2" pos="-0.4 0.4 0.6"
+            euler="0.5 0 0.2" contype="0" conaffinity="0"/>
+      <geom name="o_ellipsoid" type="ellipsoid" size="0.1 0.15 0.2" pos="0.5 0.5 0.9"
+            euler="0.1 0.2 0.3" contype="0" conaffinity="0"/>
+      <geom name="o_mesh" type="mesh" mesh="tetra" pos="-0.5 -0.4 0.3" contype="0"
+            conaffinity="0"/>
+      <geom name="o_plane" type="plane" size="2 2 0.1" pos="0 0 -0.1" contype="0"
+            conaffinity="0"/>
+    </body>
+    <body name="slider" pos="0.3 0.6 0.3">
+      <joint name="slide" type="slide" axis="1 0.2 0" damping="0.5"/>
+      <geom name="o_slider" type="box" size="0.06 0.06 0.06" euler="0.3 0.1 0"
+            contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="m1" joint="j1" gear="5"/>
+    <motor name="m2" joint="j2" gear="5"/>
+    <motor name="m3" joint="j3" gear="5"/>
+  </actuator>
+</mujoco>
+"""
+MODEL = mujoco.MjModel.from_xml_string(_ARM)
+OBSTACLE_GEOMS = [
+    "o_sphere",
+    "o_capsule",
+    "o_box",
+    "o_cylinder",
+    "o_ellipsoid",
+    "o_mesh",
+    "o_plane",
+    "o_slider",
+]
+ROBOT = Subtree("link1")
+TAU_D = 0.4
+
+
+def _state(rng: np.random.Generator) -> mujoco.MjData:
+    data = mujoco.MjData(MODEL)
+    data.qpos[:3] = rng.uniform(-1.0, 1.0, 3)
+    data.qvel[:] = rng.uniform(-1.0, 1.0, MODEL.nv)
+    mujoco.mj_forward(MODEL, data)
+    return data
+
+
+def _headways(clearance: Clearance, data: mujoco.MjData) -> np.ndarray:
+    mujoco.mj_kinematics(MODEL, data)
+    mujoco.mj_comPos(MODEL, data)
+    h, V = np.zeros(clearance.size), np.zeros(clearance.size)
+    clearance.headways(data, TAU_D, h, V, True)
+    return h
+
+
+def _shifted(data: mujoco.MjData, qacc: np.ndarray, dt: float) -> mujoco.MjData:
+    """The state dt later to second order: q + dt q̇ + dt²/2 q̈, q̇ + dt q̈."""
+    out = mujoco.MjData(MODEL)
+    out.qpos[:] = data.qpos
+    step = data.qvel + 0.5 * dt * qacc
+    mujoco.mj_integratePos(MODEL, out.qpos, step, dt)
+    out.qvel[:] = data.qvel + dt * qacc
+    out.mocap_pos[:], out.mocap_quat[:] = data.mocap_pos, data.mocap_quat
+    return out
+
+
+@pytest.mark.parametrize("obstacle", OBSTACLE_GEOMS)
+def test_rows_of_every_pair_type_match_finite_differences_of_h(obstacle: str) -> None:
+    """dh̃/dt = L u + a (Eqs. 12-13 with G at the witness points and Ġq̇) equals the central
+    difference of h̃ along MuJoCo's own motion, at generic states, for every robot geom."""
+    cbf = CBFFilter(MODEL, [Geom(obstacle)], robot=ROBOT, time_headway=TAU_D, ctrl_bounds=None)
+    rng = np.random.default_rng(abs(hash(obstacle)) % 2**32)
+    checked = 0
+    for _ in range(12):
+        data = _state(rng)
+        u = rng.uniform(-1.0, 1.0, MODEL.nu)
+        data.ctrl[:] = u
+        mujoco.mj_forward(MODEL, data)
+        rows = cbf.rows(data)
+        dt = 1e-5
+        plus = _headways(cbf.clearance, _shifted(data, data.qacc, dt))
+        minus = _headways(cbf.clearance, _shifted(data, data.qacc, -dt))
+        fd = (plus - minus) / (2 * dt)
+        for k, row in enumerate(rows):
+            if row.V > 0.5:  # far pairs: their witness points can jump between faces
+                continue
+            predicted = float(row.L @ u + row.a)
+            assert predicted == pytest.approx(fd[k], rel=2e-4, abs=2e-4), cbf.clearance.names[k]
+            checked += 1
+    assert checked >= 3
+
+
+def test_gradient_G_is_the_derivative_of_V() -> None:
+    """V̇ = G q̇ at the witness points (the envelope theorem), also for the moving slider."""
+    clearance = Clearance(
+        MODEL, [GeomPairs(MODEL, [(MODEL.geom("g2").id, MODEL.geom(g).id) for g in OBSTACLE_GEOMS])]
+    )
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        data = _state(rng)
+        mujoco.mj_comPos(MODEL, data)
+        G = clearance.jacobian(data)[1].copy()
+        eps = 1e-6
+        moved = []
+        for sign in (1.0, -1.0):
+            d = mujoco.MjData(MODEL)
+            d.qpos[:] = data.qpos
+            mujoco.mj_integratePos(MODEL, d.qpos, data.qvel, sign * eps)
+            mujoco.mj_kinematics(MODEL, d)
+            moved.append(clearance.distances(d).copy())
+        np.testing.assert_allclose(G @ data.qvel, (moved[0] - moved[1]) / (2 * eps), atol=1e-6)
+
+
+def test_mocap_obstacle_is_followed_without_rebuild() -> None:
+    cbf = CBFFilter(MODEL, [Geom("o_box")], robot=ROBOT, ctrl_bounds=None)
+    data = _state(np.random.default_rng(2))
+    before = cbf.rows(data)[0].V
+    data.mocap_pos[0] += (0.0, 0.0, 0.25)
+    mujoco.mj_forward(MODEL, data)
+    after = cbf.rows(data)[0].V
+    ft = np.zeros(6)
+    truth = mujoco.mj_geomDistance(
+        MODEL, data, MODEL.geom("g1").id, MODEL.geom("o_box").id, 10.0, ft
+    )
+    assert after != pytest.approx(before)
+    assert after == pytest.approx(truth, abs=1e-12)
+
+
+def test_whole_body_filter_keeps_every_geom_out_under_an_adversary() -> None:
+    """The sampled-data condition with the whole subtree: the arm pushed into a box by full
+    torque; V over every robot–obstacle pair, recomputed after every physics step, stays ≥ 0."""
+    from mjcbf.safety.monitor import SafetyMonitor
+
+    obstacles = [Geom("o_box"), Geom("o_slider")]
+    cbf = CBFFilter(
+        MODEL,
+        obstacles,
+        robot=ROBOT,
+        time_headway=0.3,
+        alpha=5.0,
+        ctrl_bounds=None,
+        discretization="sampled",
+        period_steps=5,
+    )
+    monitor = SafetyMonitor(MODEL, obstacles, robot=ROBOT)
+    data = mujoco.MjData(MODEL)
+    data.qpos[:3] = (-0.3, 0.3, 0.2)
+    mujoco.mj_forward(MODEL, data)
+    assert monitor.distance(data) > 0.05
+    box = data.geom_xpos[MODEL.geom("o_box").id].copy()
+    jac = np.zeros((3, MODEL.nv))
+    min_V, active = np.inf, 0
+    for _ in range(150):
+        mujoco.mj_forward(MODEL, data)
+        mujoco.mj_jacSite(MODEL, data, jac, None, MODEL.site("tip").id)
+        push = jac[:, :3].T @ (box - data.site_xpos[MODEL.site("tip").id])
+        u_hat = 3.0 * push / max(float(np.max(np.abs(push))), 1e-9)
+        result = cbf.filter(data, u_hat)
+        assert np.all(np.isfinite(result.u))
+        active += result.active
+        data.ctrl[:] = result.u
+        for _ in range(5):
+            mujoco.mj_step(MODEL, data)
+            min_V = min(min_V, monitor.distance(data))
+    assert active > 20 and min_V >= 0.0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        (
+            {"obstacles": [Geom("nope")], "robot": ROBOT},
+            UnknownNameError,
+            "unknown obstacle geom 'nope'; the model's geoms: g1, g2, g3, o_sphere, o_capsule",
+        ),
+        (
+            {"obstacles": [Geom("o_box")], "robot": ["g1", "gx"]},
+            UnknownNameError,
+            "unknown robot geom 'gx'; the model's geoms:",
+        ),
+        (
+            {"obstacles": [Geom("g2")], "robot": ROBOT},
+            InvalidParameterError,
+            "geom 'g2' is both a robot geom and an obstacle; remove it from one",
+        ),
+        (
+            {"obstacles": [Geom("o_box")], "robot": Subtree("obstacles")},
+            InvalidParameterError,
+            "Subtree('obstacles') has no collision geoms (contype or conaffinity != 0); its geoms: "
+            "o_sphere, o_capsule, o_box",
+        ),
+        (
+            {"obstacles": [Geom("o_box")], "robot": Subtree("nobody")},
+            UnknownNameError,
+            "unknown body: Subtree('nobody'); the model's bodies: link1, link2, link3",
+        ),
+        (
+            {"obstacles": [Geom("o_box")], "robot": Subtree("world")},
+            UnknownNameError,
+            "the world body has no subtree to guard: Subtree('world')",
+        ),
+        (
+            {"obstacles": [Geom("o_box")], "robot": ROBOT, "point": "tip"},
+            InvalidParameterError,
+            "give point= (one site or body) or robot= (geoms), not both",
+        ),
+        (
+            {"obstacles": [Geom("o_box")], "robot": []},
+            InvalidParameterError,
+            "robot must name at least one geom, got an empty list",
+        ),
+        (
+            {"obstacles": [HalfSpace((0.0, 0.0, 1.0), 0.0)], "robot": ROBOT},
+            InvalidParameterError,
+            "with robot=, obstacles must be mjcbf.Geom or 3-D mjcbf.Sphere",
+        ),
+        (
+            {"obstacles": [Sphere((0.0, 0.0), 0.1)], "robot": ROBOT},
+            InvalidParameterError,
+            "with robot=, obstacles must be mjcbf.Geom or 3-D mjcbf.Sphere",
+        ),
+        (
+            {"obstacles": [Geom("o_box")], "point": "tip", "self_collision": True},
+            InvalidParameterError,
+            "self_collision=True needs robot= (the robot's geoms), not a single point",
+        ),
+    ],
+)
+def test_bad_whole_body_input_is_refused_by_name(
+    kwargs: dict[str, object], error: type[Exception], message: str
+) -> None:
+    with pytest.raises(error) as err:
+        CBFFilter(MODEL, **kwargs)  # type: ignore[arg-type]
+    assert message in str(err.value)
+
+
+def test_a_geom_type_mujoco_cannot_measure_is_refused() -> None:
+    xml = """<mujoco><asset><hfield name="hf" nrow="3" ncol="3" size="1 1 0.1 0.1"/></asset>
+      <worldbody><geom name="ground" type="hfield" hfield="hf"/>
+      <body name="b"><joint axis="0 0 1"/><geom name="g" size="0.1" pos="0.5 0 0"/></body>
+      </worldbody><actuator><motor joint="j" /></actuator></mujoco>""".replace(
+        '<joint axis="0 0 1"/>', '<joint name="j" axis="0 0 1"/>'
+    )
+    model = mujoco.MjModel.from_xml_string(xml)
+    with pytest.raises(UnsupportedModelError) as err:
+        CBFFilter(model, [Geom("ground")], robot=Subtree("b"))
+    assert str(err.value) == (
+        "obstacle geom 'ground' is of type mjGEOM_HFIELD, whose distance MuJoCo cannot measure "
+        "(mj_geomDistance); use a primitive or a convex mesh"
+    )
+
+
+def test_self_collision_pairs_follow_mujocos_filter() -> None:
+    """Parent-child pairs and <exclude> are dropped, contype/conaffinity respected."""
+    xml = """<mujoco><worldbody>
+      <body name="a"><joint axis="0 0 1"/><geom name="ga" size="0.1"/>
+        <body name="b" pos="0.3 0 0"><joint axis="0 0 1"/><geom name="gb" size="0.1"/>
+          <body name="c" pos="0.3 0 0"><joint axis="0 0 1"/><geom name="gc" size="0.1"/>
+            <geom name="gc2" size="0.05" pos="0.1 0 0" contype="2" conaffinity="2"/>
+            <body name="d" pos="0.3 0 0"><joint axis="0 0 1"/><geom name="gd" size="0.1"/>
+            </body></body></body></body></worldbody>
+      <contact><exclude body1="a" body2="d"/></contact></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    geoms = [model.geom(n).id for n in ("ga", "gb", "gc", "gc2", "gd")]
+    pairs = {
+        (model.geom(a).name, model.geom(b).name) for a, b in self_collision_pairs(model, geoms)
+    }
+    # a-b, b-c, c-d parents; a-d excluded; gc2 (contype 2) meets nothing of type 1; gc/gc2 one body
+    assert pairs == {("ga", "gc"), ("gb", "gd")}
