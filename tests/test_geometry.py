@@ -109,7 +109,9 @@ def test_rows_of_every_pair_type_match_finite_differences_of_h(obstacle: str) ->
     """dh̃/dt = L u + a (Eqs. 12-13 with G at the witness points and Ġq̇) equals the central
     difference of h̃ along MuJoCo's own motion, at generic states, for every robot geom."""
     cbf = CBFFilter(MODEL, [Geom(obstacle)], robot=ROBOT, time_headway=TAU_D, ctrl_bounds=None)
-    rng = np.random.default_rng(abs(hash(obstacle)) % 2**32)
+    rng = np.random.default_rng(OBSTACLE_GEOMS.index(obstacle))
+    # MuJoCo's convex solver (ellipsoid, mesh) is only as precise as ccd_tolerance
+    rel = 5e-3 if obstacle in ("o_ellipsoid", "o_mesh") else 2e-4
     checked = 0
     for _ in range(12):
         data = _state(rng)
@@ -125,7 +127,7 @@ def test_rows_of_every_pair_type_match_finite_differences_of_h(obstacle: str) ->
             if row.V > 0.5:  # far pairs: their witness points can jump between faces
                 continue
             predicted = float(row.L @ u + row.a)
-            assert predicted == pytest.approx(fd[k], rel=2e-4, abs=2e-4), cbf.clearance.names[k]
+            assert predicted == pytest.approx(fd[k], rel=rel, abs=2e-4), cbf.clearance.names[k]
             checked += 1
     assert checked >= 3
 
@@ -307,3 +309,61 @@ def test_self_collision_pairs_follow_mujocos_filter() -> None:
     }
     # a-b, b-c, c-d parents; a-d excluded; gc2 (contype 2) meets nothing of type 1; gc/gc2 one body
     assert pairs == {("ga", "gc"), ("gb", "gd")}
+
+
+def test_point_against_a_model_geom_matches_the_python_sphere() -> None:
+    """The arm's tip against the env's own obstacle geom (a sphere on a mocap body) gives the same
+    rows as the equivalent mjcbf.Sphere, the paper's closed form (Eqs. 8-13)."""
+    import gymnasium as gym
+
+    from mjcbf.envs.two_link_arm import TwoLinkArmEnv
+
+    env = gym.make("mjcbf/TwoLinkArm-v0", gravity=9.81).unwrapped
+    assert isinstance(env, TwoLinkArmEnv)
+    env.reset(seed=3, options={"scenario": "paper-vertical"})
+    model, data = env.model, env.data
+    data.qvel[:] = (0.7, -0.4)
+    mujoco.mj_forward(model, data)
+    by_geom = CBFFilter(model, [Geom("obstacle_geom")], time_headway=1.8, ctrl_bounds=None)
+    by_sphere = CBFFilter(model, env.obstacles, time_headway=1.8, ctrl_bounds=None)
+    (g,), (s,) = by_geom.rows(data), by_sphere.rows(data)
+    assert g.V == pytest.approx(s.V, abs=1e-12) and g.h == pytest.approx(s.h, abs=1e-12)
+    np.testing.assert_allclose(g.L, s.L, rtol=1e-9, atol=1e-12)
+    assert g.a == pytest.approx(s.a, rel=1e-6, abs=1e-8)
+    # moving the geom (mocap) moves the barrier; the Python sphere stays where it was built
+    data.mocap_pos[model.body("obstacle").mocapid[0]] += (0.1, 0.0, 0.0)
+    mujoco.mj_forward(model, data)
+    assert by_geom.rows(data)[0].V != pytest.approx(by_sphere.rows(data)[0].V, abs=1e-3)
+    env.close()
+
+
+def test_an_obstacle_moved_during_the_period_is_outside_the_guarantee() -> None:
+    """docs/geometry.md: the prediction assumes the mocap pose of the call. A box pushed into a
+    resting arm between two physics steps is entered; the filter answers only at its next call."""
+    from mjcbf.safety.monitor import SafetyMonitor
+
+    cbf = CBFFilter(
+        MODEL,
+        [Geom("o_box")],
+        robot=ROBOT,
+        ctrl_bounds=None,
+        discretization="sampled",
+        period_steps=5,
+    )
+    monitor = SafetyMonitor(MODEL, [Geom("o_box")], robot=ROBOT)
+    data = mujoco.MjData(MODEL)
+    data.qpos[:3] = (-0.3, 0.3, 0.2)
+    mujoco.mj_forward(MODEL, data)
+    hold = CBFFilter(MODEL, [Geom("o_box")], robot=ROBOT, ctrl_bounds=None).rows(data)
+    assert min(r.V for r in hold) > 0.05
+    result = cbf.filter(data, np.zeros(MODEL.nu))
+    assert result.feasible
+    data.ctrl[:] = result.u
+    tip = data.geom_xpos[MODEL.geom("g3").id].copy()
+    for _ in range(5):  # the user moves the box onto the link within the period
+        data.mocap_pos[0] += (tip - data.geom_xpos[MODEL.geom("o_box").id]) / 3.0
+        mujoco.mj_step(MODEL, data)
+    assert monitor.distance(data) < 0.0
+    mujoco.mj_forward(MODEL, data)
+    later = cbf.filter(data, np.zeros(MODEL.nu))  # the next call sees it and acts
+    assert later.V < 0.0 and later.active

@@ -502,12 +502,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--suite",
-        choices=("random-starts", "certified"),
+        choices=("random-starts", "certified", "wholebody"),
         default="random-starts",
         help="random-starts (default): the filters from random safe starts, 1 ms physics, "
         "torque-limited and not; certified: starts in the braking shield's certified set, the "
-        "arm at ±40 N m and Reacher-v5 (mjcbf.bench.certified; --filters is ignored there)",
+        "arm at ±40 N m and Reacher-v5 (mjcbf.bench.certified; --filters is ignored there); "
+        "wholebody: certified starts of any MuJoCo env with a robot subtree and obstacle geoms, "
+        "by default mjcbf/Arm7-v0 (mjcbf.bench.wholebody; default --out a fresh "
+        "out/bench-wholebody)",
     )
+    wholebody = parser.add_argument_group("--suite wholebody")
+    wholebody.add_argument(
+        "--env", default="mjcbf/Arm7-v0", help="registered env id (default mjcbf/Arm7-v0)"
+    )
+    wholebody.add_argument(
+        "--robot", default="link1", help="root body of the robot's subtree (default link1)"
+    )
+    wholebody.add_argument(
+        "--obstacle",
+        action="append",
+        default=None,
+        metavar="GEOM",
+        help="an obstacle geom, repeatable (default: obstacle)",
+    )
+    wholebody.add_argument(
+        "--self-collision", action="store_true", help="filter and count the robot's self pairs"
+    )
+    wholebody.add_argument(
+        "--joint-limits", action="store_true", help="filter and count the joint limits"
+    )
+    wholebody.add_argument(
+        "--time-headway", type=float, default=0.2, help="τ_d [s] of the filter (default 0.2)"
+    )
+    wholebody.add_argument("--alpha", type=float, default=10.0, help="α [1/s] (default 10)")
+    wholebody.add_argument("--force", action="store_true", help="write into a non-empty --out")
     parser.add_argument(
         "--envs",
         nargs="+",
@@ -602,6 +630,10 @@ def run(args: argparse.Namespace) -> int:
         from mjcbf.bench import certified
 
         return certified.run(args)
+    if args.suite == "wholebody":
+        from mjcbf.bench import wholebody
+
+        return wholebody.run(args)
     n_episodes, duration = size_of(args)
     episodes = sample_episodes(args.seed, n_episodes, duration)
     configs = configurations(args.periods, args.filters)

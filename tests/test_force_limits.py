@@ -1,0 +1,161 @@
+"""Force-limited actuators: forcerange as a state-dependent ctrl box, actuatorfrcrange as rows."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from mjcbf import CBFFilter, Geom, Sphere, Subtree
+from mjcbf.safety.bounds import CtrlBox
+from mjcbf.safety.dynamics import AffineDynamics
+
+# Position servos with kp, kv and forcerange (as real arms ship), a motor on a joint whose total
+# actuator force is limited (actuatorfrcrange), gravity, a box obstacle on a mocap body.
+_XML = """
+<mujoco>
+  <compiler angle="radian"/>
+  <option timestep="0.002" integrator="Euler" gravity="0 0 -9.81"><flag contact="disable"/></option>
+  <worldbody>
+    <body name="link1" pos="0 0 0.5">
+      <joint name="j1" axis="0 0 1" range="-2 2" damping="0.5" armature="0.05"/>
+      <geom name="g1" type="capsule" fromto="0 0 0 0.3 0 0" size="0.04"/>
+      <body name="link2" pos="0.3 0 0">
+        <joint name="j2" axis="0 1 0" range="-2 2" damping="0.5" armature="0.05"
+               actuatorfrcrange="-6 6"/>
+        <geom name="g2" type="capsule" fromto="0 0 0 0.3 0 0" size="0.035"/>
+        <site name="tip" pos="0.3 0 0"/>
+      </body>
+    </body>
+    <body name="box_body" mocap="true" pos="0.45 0.25 0.5">
+      <geom name="box" type="box" size="0.05 0.05 0.05" contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="p1" joint="j1" kp="50" kv="5" ctrlrange="-2 2" forcerange="-8 8"/>
+    <position name="p2" joint="j2" kp="40" kv="4" ctrlrange="-2 2" forcerange="-10 10"/>
+    <motor name="m2" joint="j2" gear="1" ctrlrange="-3 3"/>
+  </actuator>
+</mujoco>
+"""
+MODEL = mujoco.MjModel.from_xml_string(_XML)
+
+
+def _data(q: tuple[float, float], qd: tuple[float, float]) -> mujoco.MjData:
+    data = mujoco.MjData(MODEL)
+    data.qpos[:], data.qvel[:] = q, qd
+    mujoco.mj_forward(MODEL, data)
+    return data
+
+
+def test_the_box_ends_are_where_mujoco_starts_to_clamp() -> None:
+    dyn = AffineDynamics(MODEL)
+    box = CtrlBox(
+        MODEL, dyn.actuators, (MODEL.actuator_ctrlrange[:, 0], MODEL.actuator_ctrlrange[:, 1])
+    )
+    data = _data((0.3, -0.4), (0.5, -1.0))
+    lo, hi = box.at(data)
+    for i, name in ((0, "p1"), (1, "p2")):
+        f_lo, f_hi = MODEL.actuator(name).forcerange
+        for u, force in ((lo[i], f_lo), (hi[i], f_hi)):
+            if MODEL.actuator_ctrlrange[i, 0] < u < MODEL.actuator_ctrlrange[i, 1]:
+                data.ctrl[:] = 0.0
+                data.ctrl[i] = u
+                mujoco.mj_forward(MODEL, data)
+                assert data.actuator_force[i] == pytest.approx(force, abs=1e-9)
+    assert box.moves and lo[2] == -3.0 and hi[2] == 3.0  # the motor keeps its ctrlrange
+
+
+def test_inside_the_box_the_acceleration_is_affine_in_ctrl() -> None:
+    """MuJoCo's qacc equals M⁻¹(B u + c) for every u in the box and meeting the coupling rows."""
+    dyn = AffineDynamics(MODEL)
+    box = CtrlBox(
+        MODEL, dyn.actuators, (MODEL.actuator_ctrlrange[:, 0], MODEL.actuator_ctrlrange[:, 1])
+    )
+    rng = np.random.default_rng(0)
+    checked = 0
+    for _ in range(200):
+        data = _data(tuple(rng.uniform(-1.5, 1.5, 2)), tuple(rng.uniform(-2, 2, 2)))
+        lo, hi = box.at(data)
+        u = rng.uniform(lo, hi)
+        A, b = box.rows(data)
+        if np.any(A @ u < b):
+            continue
+        sol = dyn.solve(data).copy()
+        data.ctrl[:] = u
+        mujoco.mj_forward(MODEL, data)
+        np.testing.assert_allclose(data.qacc, sol[:-1].T @ u + sol[-1], rtol=1e-9, atol=1e-9)
+        checked += 1
+    assert checked > 50
+
+
+def test_coupling_rows_are_the_joints_actuatorfrcrange() -> None:
+    dyn = AffineDynamics(MODEL)
+    box = CtrlBox(MODEL, dyn.actuators, None)
+    data = _data((0.2, 0.1), (0.0, 0.5))
+    A, b = box.rows(data)
+    assert A.shape == (2, 3)
+    # joint j2's total force: p2 + m2; the rows bound it within [-6, 6]
+    u = np.array([0.0, -0.05, 0.0])  # p2 pushes -8 N m: the motor must give +2 (within ±3)
+    u[2] = (b[0] - A[0, :2] @ u[:2]) / A[0, 2]  # on the lower row
+    data.ctrl[:] = u
+    mujoco.mj_forward(MODEL, data)
+    assert data.qfrc_actuator[1] == pytest.approx(-6.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("discretization", ["continuous", "sampled"])
+def test_the_filter_answers_inside_the_force_box(discretization: str) -> None:
+    cbf = CBFFilter(
+        MODEL,
+        [Geom("box")],
+        robot=Subtree("link1"),
+        time_headway=0.3,
+        alpha=5.0,
+        discretization=discretization,
+        period_steps=5,
+        backup="none",
+    )
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        data = _data(tuple(rng.uniform(-1, 1, 2)), tuple(rng.uniform(-1, 1, 2)))
+        if cbf.clearance.min_distance(data) < 0.02:
+            continue
+        result = cbf.filter(data, rng.uniform(-3, 3, 3))
+        lo, hi = cbf.box.at(data)
+        assert np.all(result.u >= lo - 1e-9) and np.all(result.u <= hi + 1e-9)
+        A, b = cbf.box.rows(data)
+        if result.feasible:
+            assert np.all(A @ result.u >= b - 1e-6)
+
+
+def test_force_limited_arm_with_the_shield_stays_out_under_an_adversary() -> None:
+    """Position targets pushed through the box, the shield on (ctrl is bounded): V over every pair,
+    recomputed after every physics step, stays ≥ 0 and the filter stays feasible."""
+    from mjcbf.safety.monitor import SafetyMonitor
+
+    cbf = CBFFilter(
+        MODEL,
+        [Geom("box"), Sphere((0.0, -0.45, 0.5), 0.06)],
+        robot=Subtree("link1"),
+        time_headway=0.2,
+        alpha=10.0,
+        discretization="sampled",
+        period_steps=5,
+    )
+    assert cbf.shield is not None
+    monitor = SafetyMonitor(MODEL, cbf.obstacles, robot=Subtree("link1"))
+    data = _data((-0.6, 0.0), (0.0, 0.0))
+    data.ctrl[:2] = data.qpos
+    assert cbf.certify(data).certified
+    min_V, active = np.inf, 0
+    for k in range(150):
+        mujoco.mj_forward(MODEL, data)
+        target = np.array([0.9, 0.2, 3.0]) if k < 75 else np.array([-1.8, 0.0, -3.0])
+        result = cbf.filter(data, target)
+        assert result.feasible and np.all(np.isfinite(result.u))
+        active += result.active
+        data.ctrl[:] = result.u
+        for _ in range(5):
+            mujoco.mj_step(MODEL, data)
+            min_V = min(min_V, monitor.distance(data))
+    assert min_V >= 0.0 and active > 20
