@@ -14,13 +14,13 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+import gymnasium as gym
+import mujoco
+import numpy as np
+from matplotlib.figure import Figure
 
-import mjcbf  # noqa: E402
-from mjcbf.safety.monitor import SafetyMonitor  # noqa: E402
+import mjcbf
+from mjcbf.safety.monitor import SafetyMonitor
 
 OUT = Path(__file__).resolve().parents[2] / "docs" / "img" / "arm7_wholebody.png"
 SEED, STEPS = 3, 50
