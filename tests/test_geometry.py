@@ -199,6 +199,8 @@ def test_whole_body_filter_keeps_every_geom_out_under_an_adversary() -> None:
         u_hat = 3.0 * push / max(float(np.max(np.abs(push))), 1e-9)
         result = cbf.filter(data, u_hat)
         assert np.all(np.isfinite(result.u))
+        pair = result.nearest.split("|")  # the per-pair diagnostic: the nearest pair's names
+        assert pair[0] in ("g1", "g2", "g3") and pair[1] in ("o_box", "o_slider")
         active += result.active
         data.ctrl[:] = result.u
         for _ in range(5):

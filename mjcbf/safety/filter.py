@@ -77,6 +77,8 @@ class FilterResult(NamedTuple):
             see ``mjcbf.safety.backup``). With the shield, ``feasible`` means u is certified
             (the state it leads to can still be braked to rest safely) and ``status`` is
             "backup" when λ > 0; ``slack`` > 0 still tells when the h̃ rows were missed.
+        nearest: The barrier of least V at the call (``CBFFilter.clearance.names``: an obstacle,
+            "robot geom|obstacle geom", or "joint:lo"/"joint:hi").
     """
 
     u: Array
@@ -89,6 +91,7 @@ class FilterResult(NamedTuple):
     slack: float
     solver: str
     backup_weight: float = 0.0
+    nearest: str = ""
 
 
 def _alpha_function(alpha: Alpha) -> Callable[[float], float]:
@@ -363,6 +366,7 @@ class CBFFilter:
         self._last_u = solution.u if self._prediction is not None else None
         h, V = headways
         result = _result(u_hat, solution, float(np.min(h)), float(np.min(V)))
+        result = result._replace(nearest=self.clearance.names[int(np.argmin(V))])
         return result if self.shield is None else self._shielded(data, u_hat, result)
 
     def _shielded(self, data: mujoco.MjData, u_hat: Array, result: FilterResult) -> FilterResult:
@@ -406,6 +410,7 @@ class CBFFilter:
             status=("filtered" if active else "nominal") if feasible else "infeasible",
             slack=slack,
             solver=self._one_row_solver,
+            nearest=self.clearance.names[0],
         )
 
     def _filter_rows(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
@@ -419,7 +424,8 @@ class CBFFilter:
         )
         lo, hi = self.bounds if self.bounds is not None else (None, None)
         solution = self._solve_rows(QP(u_nominal=u_hat, L=L, b=b, lo=lo, hi=hi), self._qp_solver)
-        return _result(u_hat, solution, float(h.min()), float(V.min()))
+        result = _result(u_hat, solution, float(h.min()), float(V.min()))
+        return result._replace(nearest=self.clearance.names[int(np.argmin(V))])
 
     @staticmethod
     def _clip(u: Array, lo: Array | None, hi: Array | None) -> Array:

@@ -182,6 +182,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             "status": result.status,
             "slack": result.slack,
             "backup_weight": result.backup_weight,
+            "nearest": result.nearest,
             "nominal_action": nominal_action,
         }
         return {"cbf": cbf, "cost": 1.0 if self._step_min_V < 0.0 else 0.0}
