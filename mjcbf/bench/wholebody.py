@@ -92,10 +92,10 @@ class Setup:
     obstacles: tuple[str, ...]
     self_collision: bool
     joint_limits: bool
-    time_headway: float
-    alpha: float
+    time_headway_s: float
+    alpha_per_s: float
     seed: int
-    duration: float
+    duration_s: float
     env_step_calls: int
 
 
@@ -113,8 +113,8 @@ def make_wrapper(env: Any, setup: Setup) -> SafeActionWrapper:
         env,
         [Geom(name) for name in setup.obstacles],
         robot=Subtree(setup.robot),
-        time_headway=setup.time_headway,
-        alpha=setup.alpha,
+        time_headway=setup.time_headway_s,
+        alpha=setup.alpha_per_s,
         self_collision=setup.self_collision,
         joint_limits=setup.joint_limits,
     )
@@ -355,7 +355,7 @@ def run_episode(setup: Setup, index: int) -> dict[str, Any]:
     mujoco.mj_getState(model, data, state, STATE)
     truth = GroundTruth(model, setup)
     policy_name = POLICIES[index % len(POLICIES)]
-    n_ctrl = round(setup.duration / (float(model.opt.timestep) * int(env.frame_skip)))
+    n_ctrl = round(setup.duration_s / (float(model.opt.timestep) * int(env.frame_skip)))
     runs: dict[str, Any] = {}
     filter_ns = np.zeros(0, dtype=np.int64)
     for name in FILTERS:
@@ -641,10 +641,10 @@ def run(args: argparse.Namespace) -> int:
         obstacles=obstacles_of(args),
         self_collision=bool(args.self_collision),
         joint_limits=bool(args.joint_limits),
-        time_headway=float(args.time_headway),
-        alpha=float(args.alpha),
+        time_headway_s=float(args.time_headway),
+        alpha_per_s=float(args.alpha),
         seed=int(args.seed),
-        duration=duration,
+        duration_s=duration,
         env_step_calls=max(ENV_STEP_CALLS_MIN, math.ceil(ENV_STEP_CALLS_TOTAL / n_episodes)),
     )
     probe = make_env(setup.env_id)  # fail fast on a bad env, robot or obstacle name
@@ -707,8 +707,8 @@ def run(args: argparse.Namespace) -> int:
         f"{n_episodes} episodes of {duration:g} s on `{setup.env_id}` (robot "
         f"`Subtree({setup.robot!r})`, obstacles {', '.join(setup.obstacles)}; "
         f"self-collision {'on' if setup.self_collision else 'off'}, joint limits "
-        f"{'on' if setup.joint_limits else 'off'}; τ_d = {setup.time_headway:g} s, "
-        f"α = {setup.alpha:g}/s), each under {len(FILTERS)} filters; {wall:.0f} s wall on "
+        f"{'on' if setup.joint_limits else 'off'}; τ_d = {setup.time_headway_s:g} s, "
+        f"α = {setup.alpha_per_s:g}/s), each under {len(FILTERS)} filters; {wall:.0f} s wall on "
         f"{args.workers} workers ({args.backend}). Start acceptance "
         f"{results['start_acceptance']:.1%} ({n_episodes} of {results['start_tries']} resets "
         "certified). Unfiltered violating share of the adversarial episodes: "

@@ -11,7 +11,10 @@ from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from numpy.typing import NDArray
 
+from mjcbf.envs.cost import PhysicsStepCost
 from mjcbf.errors import InvalidParameterError, UnknownNameError
+from mjcbf.safety.geometry import Geom
+from mjcbf.safety.monitor import SafetyMonitor
 
 EPISODE_STEPS = 100  # env steps per episode (2 s at the default frame_skip of 10 x 2 ms)
 
@@ -78,7 +81,8 @@ def _vector_option(options: dict[str, Any], key: str, size: int) -> Array | None
     return value
 
 
-class Arm7Env(MujocoEnv):
+# PhysicsStepCost.step returns info of our own (mypy: not MujocoEnv.step's signature)
+class Arm7Env(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
     """A 7-DoF arm (hinges z, y, z, y, z, y, z; 0.98 m from shoulder to tool) whose position servos
     track joint targets, with a box keep-out region moved at every reset.
 
@@ -166,6 +170,7 @@ class Arm7Env(MujocoEnv):
         self._half_sizes = self.model.geom_size[self._obstacle_id].copy()
         self._qpos_low, self._qpos_high = self.model.jnt_range.copy().T
         self._scratch = mujoco.MjData(self.model)  # for reaching_pose: leaves self.data alone
+        self._monitor = SafetyMonitor(self.model, [Geom(_OBSTACLE_GEOM)], robot=list(_ROBOT_GEOMS))
 
     def _observation_space(self) -> spaces.Box:
         low_q, high_q = self.model.jnt_range.T
@@ -187,13 +192,6 @@ class Arm7Env(MujocoEnv):
         high32 = np.where(high32 > high, np.nextafter(high32, np.float32(-np.inf)), high32)
         self.action_space = spaces.Box(low=low32, high=high32, dtype=np.float32)
         return self.action_space
-
-    def _step_mujoco_simulation(self, ctrl: Array, n_frames: int) -> None:
-        self.data.ctrl[:] = ctrl
-        for _ in range(n_frames):
-            mujoco.mj_step(self.model, self.data)
-            if self.surface_distance() < 0.0:
-                self._violation_steps += 1
 
     # --- quantities -----------------------------------------------------------------------
     @property
@@ -233,13 +231,9 @@ class Arm7Env(MujocoEnv):
 
     def surface_distance(self) -> float:
         """V: the minimum signed distance from any link capsule to the box, recomputed from qpos by
-        forward kinematics [m] (negative: penetration depth; capped at 10 m)."""
-        mujoco.mj_kinematics(self.model, self.data)
-        return self._box_distance()
-
-    def _box_distance(self) -> float:
-        m, d, box = self.model, self.data, self._obstacle_id
-        return min(mujoco.mj_geomDistance(m, d, g, box, _DISTMAX, None) for g in self._robot_ids)
+        forward kinematics [m] (negative: penetration depth), by the same ground truth as the
+        wrapper's (``mjcbf.safety.monitor.SafetyMonitor``)."""
+        return self._monitor.distance(self.data)
 
     def _self_distance(self) -> float:
         m, d = self.model, self.data
@@ -292,21 +286,6 @@ class Arm7Env(MujocoEnv):
         ctrl = float(np.sum(np.square(self.data.ctrl - self.data.qpos)))
         return {"reward_distance": -distance, "reward_ctrl": -self.ctrl_cost_weight * ctrl}
 
-    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
-        self._violation_steps = 0
-        self.do_simulation(action, self.frame_skip)
-        terms = self._reward_terms()
-        obs = self._get_obs()
-        info = {
-            **terms,
-            "V": self.surface_distance(),
-            "cost": float(self._violation_steps > 0),
-            "violation_steps": self._violation_steps,
-        }
-        if self.render_mode == "human":
-            self.render()
-        return obs, sum(terms.values()), False, False, info
-
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Array, dict[str, Any]]:
@@ -347,10 +326,6 @@ class Arm7Env(MujocoEnv):
         self.data.mocap_pos[self._goal_mocap] = self._goal
         mujoco.mj_forward(self.model, self.data)
         return self._get_obs()
-
-    def _get_reset_info(self) -> dict[str, Any]:
-        v = self.surface_distance()
-        return {"V": v, "cost": float(v < 0.0)}
 
     # --- helpers --------------------------------------------------------------------------
     def _check_options(self, options: dict[str, Any]) -> dict[str, Any]:
@@ -414,7 +389,7 @@ class Arm7Env(MujocoEnv):
             mujoco.mj_kinematics(self.model, self.data)
             if (
                 self.data.site_xpos[self._site_id, 2] < _MIN_EE_HEIGHT
-                or self._box_distance() < _OBSTACLE_MARGIN
+                or self.surface_distance() < _OBSTACLE_MARGIN
                 or self._self_distance() < _SELF_MARGIN
             ):
                 continue

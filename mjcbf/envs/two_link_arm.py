@@ -11,6 +11,7 @@ from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from numpy.typing import NDArray
 
+from mjcbf.envs.cost import PhysicsStepCost
 from mjcbf.envs.model import ArmParameters, build_model
 from mjcbf.envs.scenarios import get_scenario
 from mjcbf.errors import InvalidParameterError
@@ -36,7 +37,8 @@ def _quat_z(angle: float) -> Array:
     return np.array([np.cos(angle / 2.0), 0.0, 0.0, np.sin(angle / 2.0)])
 
 
-class TwoLinkArmEnv(MujocoEnv):
+# PhysicsStepCost.step returns info of our own (mypy: not MujocoEnv.step's signature)
+class TwoLinkArmEnv(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
     """Planar point-mass 2-link arm with a spherical keep-out region (Farras & Hatanaka, Sec. 4-5).
 
     Action: normalized ctrl in [-1, 1]^2; joint torque τ = gear x ctrl [N m].
@@ -146,13 +148,6 @@ class TwoLinkArmEnv(MujocoEnv):
         self.action_space = spaces.Box(low=low, high=high, dtype=np.float64)
         return self.action_space
 
-    def _step_mujoco_simulation(self, ctrl: Array, n_frames: int) -> None:
-        self.data.ctrl[:] = ctrl
-        for _ in range(n_frames):
-            mujoco.mj_step(self.model, self.data)
-            if self.surface_distance() < 0.0:
-                self._violation_steps += 1
-
     # --- quantities -----------------------------------------------------------------------
     @property
     def q(self) -> Array:
@@ -198,21 +193,6 @@ class TwoLinkArmEnv(MujocoEnv):
         ctrl = float(np.sum(np.square(self.data.ctrl)))
         return {"reward_tracking": -tracking, "reward_ctrl": -self.ctrl_cost_weight * ctrl}
 
-    def step(self, action: Array) -> tuple[Array, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
-        self._violation_steps = 0
-        self.do_simulation(action, self.frame_skip)
-        terms = self._reward_terms()
-        obs = self._get_obs()
-        info = {
-            **terms,
-            "V": self.surface_distance(),
-            "cost": float(self._violation_steps > 0),
-            "violation_steps": self._violation_steps,
-        }
-        if self.render_mode == "human":
-            self.render()
-        return obs, sum(terms.values()), False, False, info
-
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Array, dict[str, Any]]:
@@ -238,9 +218,6 @@ class TwoLinkArmEnv(MujocoEnv):
         self._place_reference()
         mujoco.mj_forward(self.model, self.data)
         return self._get_obs()
-
-    def _get_reset_info(self) -> dict[str, Any]:
-        return {"V": self.surface_distance(), "cost": float(self.surface_distance() < 0.0)}
 
     # --- helpers --------------------------------------------------------------------------
     def _sample_obstacle(self) -> None:
