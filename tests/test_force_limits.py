@@ -73,20 +73,37 @@ def test_inside_the_box_the_acceleration_is_affine_in_ctrl() -> None:
         MODEL, dyn.actuators, (MODEL.actuator_ctrlrange[:, 0], MODEL.actuator_ctrlrange[:, 1])
     )
     rng = np.random.default_rng(0)
-    checked = 0
-    for _ in range(200):
-        data = _data(tuple(rng.uniform(-1.5, 1.5, 2)), tuple(rng.uniform(-2, 2, 2)))
+    checked = pinned = 0
+    for _ in range(300):  # fast states too: an actuator's interval can miss its ctrlrange
+        data = _data(tuple(rng.uniform(-1.9, 1.9, 2)), tuple(rng.uniform(-8, 8, 2)))
         lo, hi = box.at(data)
         u = rng.uniform(lo, hi)
         A, b = box.rows(data)
         if np.any(A @ u < b):
             continue
-        sol = dyn.solve(data).copy()
+        stuck = box.pinned(data)
+        pinned += stuck[0].size > 0
+        sol = dyn.solve(data, stuck).copy()
         data.ctrl[:] = u
         mujoco.mj_forward(MODEL, data)
         np.testing.assert_allclose(data.qacc, sol[:-1].T @ u + sol[-1], rtol=1e-9, atol=1e-9)
         checked += 1
-    assert checked > 50
+    assert checked > 50 and pinned > 5
+
+
+def test_a_zero_gain_actuator_does_not_bound_ctrl() -> None:
+    """A force-limited actuator whose force does not depend on ctrl (gain 0) leaves u free."""
+    xml = """<mujoco><worldbody><body name="b"><joint name="j" axis="0 0 1"/>
+      <geom name="g" size="0.1" pos="0.5 0 0"/></body></worldbody><actuator>
+      <general joint="j" gainprm="0" biastype="affine" biasprm="0 -1 0" forcerange="-1 1"/>
+      <motor joint="j"/></actuator></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    box = CtrlBox(model, AffineDynamics(model).actuators, None)
+    data = mujoco.MjData(model)
+    data.qpos[0] = 0.3
+    mujoco.mj_forward(model, data)
+    lo, hi = box.at(data)
+    assert np.all(np.isneginf(lo)) and np.all(np.isposinf(hi))
 
 
 def test_coupling_rows_are_the_joints_actuatorfrcrange() -> None:

@@ -369,3 +369,39 @@ def test_an_obstacle_moved_during_the_period_is_outside_the_guarantee() -> None:
     mujoco.mj_forward(MODEL, data)
     later = cbf.filter(data, np.zeros(MODEL.nu))  # the next call sees it and acts
     assert later.V < 0.0 and later.active
+
+
+@pytest.mark.parametrize("as_geom", [False, True])
+def test_the_settle_bound_covers_a_link_turning_about_itself(as_geom: bool) -> None:
+    """A bar on a hinge at its middle, a ball 1 m from the axis, V = 5e-5 m: the witness point
+    hardly moves while the bar's ends swing in. Braking to rest enters the ball, so the state
+    must not be certified (a bound of ‖G‖ at the witness would certify it)."""
+    rc, V0 = (0.001, 7e-5) if as_geom else (0.01, 5e-5)
+    r = 1.0 - rc - V0
+    xml = f"""<mujoco><option timestep="0.002" gravity="0 0 0"/><worldbody>
+      <body name="link"><joint name="j" axis="0 0 1"/>
+        <geom name="bar" type="capsule" fromto="-0.5 0 0 0.5 0 0" size="{rc}" mass="1"/></body>
+      <geom name="ball" pos="0 1 0" size="{r}" contype="0" conaffinity="0"/></worldbody>
+      <actuator><motor joint="j" ctrlrange="-50 50"/></actuator></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    obstacle = Geom("ball") if as_geom else Sphere((0.0, 1.0, 0.0), r)
+    cbf = CBFFilter(model, [obstacle], robot=["bar"], discretization="sampled", period_steps=1)
+    shield = cbf.shield
+    assert shield is not None
+    data = mujoco.MjData(model)
+    data.qvel[0] = 1.2
+    mujoco.mj_forward(model, data)
+    certificate = cbf.certify(data)
+    probe = mujoco.MjData(model)  # the braking plan, continued by hand to rest
+    probe.qvel[0] = 1.2
+    mujoco.mj_forward(model, probe)
+    min_V = cbf.clearance.min_distance(probe)
+    for _ in range(300):
+        probe.ctrl[:] = shield.braking_ctrl(probe)[0]
+        for _ in range(shield.hold_periods * shield.n_steps):
+            mujoco.mj_step(model, probe)
+            mujoco.mj_kinematics(model, probe)
+            min_V = min(min_V, cbf.clearance.min_distance(probe))
+        mujoco.mj_forward(model, probe)
+    assert min_V < 0.0
+    assert not certificate.certified

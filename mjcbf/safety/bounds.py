@@ -99,7 +99,9 @@ class CtrlBox:
         self.static = bounds
         self._lo = np.full(nu, -np.inf) if bounds is None else np.array(bounds[0], dtype=float)
         self._hi = np.full(nu, np.inf) if bounds is None else np.array(bounds[1], dtype=float)
-        self._forced = np.flatnonzero(model.actuator_forcelimited.astype(bool))
+        # a zero gain: the force does not depend on ctrl, so its limits do not bound ctrl
+        forced = model.actuator_forcelimited.astype(bool) & (model.actuator_gainprm[:, 0] != 0.0)
+        self._forced = np.flatnonzero(forced)
         self._force_lo = model.actuator_forcerange[self._forced, 0].astype(np.float64)
         self._force_hi = model.actuator_forcerange[self._forced, 1].astype(np.float64)
         self._coupled = [
@@ -135,6 +137,24 @@ class CtrlBox:
         new_hi = np.maximum(new_hi, new_lo)  # an empty intersection: the nearest static bound
         lo[idx], hi[idx] = new_lo, new_hi
         return lo, hi
+
+    def pinned(self, data: mujoco.MjData) -> tuple[NDArray[np.int64], Array]:
+        """The force-limited actuators whose interval of unclamped force misses the static bounds
+        (every ctrl in the box gives the same clamped force), and that force [N or N m]: for them
+        ``gain · u + bias`` is not the force MuJoCo applies."""
+        if not self.moves:
+            return np.zeros(0, dtype=np.int64), np.zeros(0)
+        idx, gain = self._forced, self.actuators.gain[self._forced]
+        lo, hi = self._lo[idx], self._hi[idx]
+        bias = self.actuators.bias_force(data)[idx]
+        f_lo, f_hi = (
+            np.minimum(gain * lo, gain * hi) + bias,
+            np.maximum(gain * lo, gain * hi) + bias,
+        )
+        above, below = f_lo >= self._force_hi, f_hi <= self._force_lo
+        out = above | below
+        force = np.where(above, self._force_hi, self._force_lo)
+        return idx[out], force[out]
 
     def rows(self, data: mujoco.MjData) -> CouplingRows:
         """The ``actuatorfrcrange`` rows ``A u ≥ b`` at the state of ``data`` (none when no

@@ -185,17 +185,31 @@ class AffineDynamics:
         self.sol = np.zeros((nu + 1, nv))  # M⁻¹ [Bᵀ; cᵀ], by mj_solveM
         self._c = self._rhs[nu]  # c = qfrc_smooth − qfrc_actuator + c_act [N m]
         self._nu = nu
+        self._pinned_last = False  # True: rows of _rhs were zeroed by the last solve
 
     def __setstate__(self, state: dict[str, object]) -> None:
         """After unpickling: the row buffers are views again (pickle copies them apart)."""
         self.__dict__.update(state)
         self._c = self._rhs[self._nu]
 
-    def solve(self, data: mujoco.MjData) -> Array:
-        """M⁻¹ [Bᵀ; cᵀ] as rows ((M⁻¹B)ᵀ, then (M⁻¹c)ᵀ) at the current state. Shape (nu + 1, nv)."""
-        if not self.actuators.constant:
+    def solve(
+        self, data: mujoco.MjData, pinned: tuple[NDArray[np.int64], Array] | None = None
+    ) -> Array:
+        """M⁻¹ [Bᵀ; cᵀ] as rows ((M⁻¹B)ᵀ, then (M⁻¹c)ᵀ) at the current state. Shape (nu + 1, nv).
+
+        ``pinned``: actuators whose force is clamped for every ctrl in the box, and that force
+        (``CtrlBox.pinned``): their columns of B are 0 and c holds the clamped force instead of
+        their bias."""
+        if not self.actuators.constant or self._pinned_last:
             self._rhs[: self._nu] = self.actuators.B(data).T
+            self._pinned_last = False
         self.actuators.nonctrl_forces(data, self._c)
+        if pinned is not None and pinned[0].size:
+            idx, force = pinned
+            moment = self.actuators.moment(data)[idx]
+            self._c += moment.T @ (force - self.actuators.bias_force(data)[idx])
+            self._rhs[idx] = 0.0
+            self._pinned_last = True
         mujoco.mj_solveM(self.model, data, self.sol, self._rhs)
         return self.sol
 

@@ -271,7 +271,8 @@ class CBFFilter:
         per barrier (``self.clearance.names``)."""
         if self._packed is not None:
             return barrier_rows(self._packed, self.dynamics.evaluate(data), self.tau_d)  # type: ignore[attr-defined]
-        L, a, h, V = self.clearance.rows(data, self.dynamics.solve(data), self.tau_d)
+        sol = self.dynamics.solve(data, self.box.pinned(data))
+        L, a, h, V = self.clearance.rows(data, sol, self.tau_d)
         return [
             BarrierRow(L=L[i], a=float(a[i]), h=float(h[i]), V=float(V[i])) for i in range(V.size)
         ]
@@ -514,8 +515,9 @@ def _constraints(
             raise InvalidParameterError(
                 "self_collision=True needs robot= (the robot's geoms), not a single point"
             )
-        if spheres or planes:
-            constraints.append(PointObstacles(model, dynamics, [*spheres, *planes]))
+        if spheres or planes:  # in the user's order
+            python = [o for o in obstacles if not isinstance(o, Geom)]
+            constraints.append(PointObstacles(model, dynamics, python))
         if obstacle_ids:
             constraints.append(PointGeoms(model, dynamics, obstacle_ids))
     else:

@@ -312,18 +312,26 @@ class GeomPairs(Constraint):
             G[k] = n @ (jac - jac_b)
 
     def travel_gains(self, data: mujoco.MjData) -> Array:
-        """‖J_a(w_a) − J_b(w_b)‖₂ per pair: the witness points' relative displacement in any
-        direction, so that a rotating normal is covered too."""
-        m, gains = self.model, np.zeros(self.size)
-        for k in range(self.size):
-            dist, ft = self.witness(data, k)
-            if dist >= DISTMAX:
-                continue
-            body_a, body_b = self._bodies[k]
-            mujoco.mj_jac(m, data, self._jac, None, ft[:3], body_a)
-            mujoco.mj_jac(m, data, self._jac_b, None, ft[3:], body_b)
-            gains[k] = float(np.linalg.norm(self._jac - self._jac_b, 2))
-        return gains
+        """Per pair, the bound of :func:`geom_travel_gain` of both geoms, summed: every point of
+        either geom, not only the witness points (a link turning about itself swings its far end
+        while its witness point stays)."""
+        m = self.model
+        return np.array(
+            [geom_travel_gain(m, data, a) + geom_travel_gain(m, data, b) for a, b in self.pairs]
+        )
+
+
+def geom_travel_gain(model: mujoco.MjModel, data: mujoco.MjData, geom: int) -> float:
+    """A bound on the displacement of every point of ``geom`` per unit joint displacement,
+    ‖J_c‖₂ + r ‖J_ω‖₂ [m/rad] (J_c at the geom's centre, J_ω its body's rotation, r the geom's
+    bounding radius ``geom_rbound``): |δx| ≤ |δc| + |δθ| |x − c| to first order. 0 for a geom
+    that no joint moves. Valid after ``mj_kinematics`` and ``mj_comPos``."""
+    if model.body_weldid[model.geom_bodyid[geom]] == 0:  # welded to the world (or mocap)
+        return 0.0
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    mujoco.mj_jacGeom(model, data, jacp, jacr, geom)
+    radius = float(model.geom_rbound[geom])
+    return float(np.linalg.norm(jacp, 2)) + radius * float(np.linalg.norm(jacr, 2))
 
 
 def _normal(segment: Array, dist: float, centres: Array) -> Array:
@@ -367,6 +375,11 @@ class PointGeoms(Constraint):
             mujoco.mj_jac(m, data, self._jac_b, None, self._w, int(m.geom_bodyid[g]))
             G[k] = self._n @ (J - self._jac_b)
 
+    def travel_gains(self, data: mujoco.MjData) -> Array:
+        """‖J_p‖₂ of the point plus :func:`geom_travel_gain` of each obstacle geom."""
+        point = float(np.linalg.norm(self.dynamics.jacobian(data), 2))
+        return np.array([point + geom_travel_gain(self.model, data, g) for g in self.geoms])
+
 
 class GeomSpheres(Constraint):
     """Robot geoms against ``Sphere`` obstacles (3-D): V = distance from the geom to the centre
@@ -403,6 +416,10 @@ class GeomSpheres(Constraint):
             V[k] = d - self.radii[s]
             mujoco.mj_jac(m, data, self._jac, None, self._w, int(m.geom_bodyid[g]))
             G[k] = -(self._n @ self._jac)
+
+    def travel_gains(self, data: mujoco.MjData) -> Array:
+        """:func:`geom_travel_gain` of each robot geom (the spheres are fixed)."""
+        return np.array([geom_travel_gain(self.model, data, g) for g, _ in self.pairs])
 
 
 class JointLimits(Constraint):

@@ -1,8 +1,9 @@
 """Ground truth for safety claims: V recomputed from the state, never taken from the filter.
 
-The monitor measures every pair there is, by its own code: it shares neither the filter's
-cutoff nor its pair selection (``mjcbf.safety.geometry``), only MuJoCo's distance query
-``mj_geomDistance`` and, for a single point against a geom, ``mjcbf.safety.shapes``.
+The monitor measures every pair there is, with no cutoff and no dropping of rows: it does not
+share the filter's ``Clearance``. It does share the name resolution and the self-collision pair
+filter of ``mjcbf.safety.geometry``, MuJoCo's distance query ``mj_geomDistance`` and, for a single
+point against a geom, ``mjcbf.safety.shapes``.
 """
 
 from __future__ import annotations

@@ -96,7 +96,7 @@ class OnePeriodPrediction:
         step up, or down where it would pass ``hi``, default the ctrlrange)."""
         mujoco.mj_getState(self.model, data, self._state, self._spec)
         h0, V0 = self._simulate(u_ref)
-        hi = self._hi if hi is None else hi
+        hi = self._hi if hi is None else np.minimum(hi, self._hi)
         nu = self.model.nu
         dh, dV = np.zeros((h0.size, nu)), np.zeros((V0.size, nu))
         for i in range(nu):
