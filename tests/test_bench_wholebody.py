@@ -97,8 +97,9 @@ def test_a_non_empty_out_is_refused_unless_forced(
 
 def test_the_start_is_restored_exactly_for_each_filter() -> None:
     """The episode's two runs start from the same state: mocap pose included."""
-    setup = wholebody.Setup("mjcbf/Arm7-v0", "link1", ("obstacle",), False, False, 0.2, 10.0, 0,
-                            0.1, 1)
+    setup = wholebody.Setup(
+        "mjcbf/Arm7-v0", "link1", ("obstacle",), False, False, 0.2, 10.0, 0, 0.1, 1
+    )
     env = wholebody.make_env(setup.env_id)
     env.reset(seed=wholebody.reset_seed(0, 1, 0))
     model, data = env.model, env.data
@@ -109,3 +110,28 @@ def test_the_start_is_restored_exactly_for_each_filter() -> None:
     assert not np.array_equal(data.mocap_pos, mocap)
     mujoco.mj_setState(model, data, state, wholebody.STATE)
     np.testing.assert_array_equal(data.mocap_pos, mocap)
+
+
+def test_the_fallback_adversary_drives_the_arm_into_the_box() -> None:
+    """Envs without ``reaching_pose`` get ``towards_obstacle``: ctrl within the action space,
+    and on Arm7 (seed 2) it takes the unfiltered arm inside the box within 1 s."""
+    setup = wholebody.Setup(
+        "mjcbf/Arm7-v0", "link1", ("obstacle",), False, False, 0.2, 10.0, 0, 1.0, 1
+    )
+    env = wholebody.make_env(setup.env_id)
+    env.reset(seed=2)
+    model, data = env.model, env.data
+    lo, hi = np.asarray(env.action_space.low), np.asarray(env.action_space.high)
+    policy = wholebody.towards_obstacle(env, setup, model.geom("obstacle").id, lo, hi)
+    truth = wholebody.GroundTruth(model, setup)
+    v_min = truth.measure(data)[0]
+    assert v_min > 0.0
+    for k in range(50):
+        mujoco.mj_forward(model, data)
+        u = policy(k, data)
+        assert u.shape == (model.nu,) and np.all(u >= lo) and np.all(u <= hi)
+        data.ctrl[:] = u
+        for _ in range(env.frame_skip):
+            mujoco.mj_step(model, data)
+            v_min = min(v_min, truth.measure(data)[0])
+    assert v_min < 0.0
