@@ -5,7 +5,7 @@ GC off while timing; median and p99 in µs):
 
 * ours: ``mjcbf.CBFFilter(model, [Geom("obstacle")], robot=Subtree("link1"), time_headway=0.2,
   alpha=10.0)`` ``.filter(data, u)`` with ``discretization="continuous"`` (7 rows + DAQP), with
-  ``discretization="sampled", period_steps=env.frame_skip, backup="none"`` and with the same
+  ``discretization="sampled", period_steps=env.frame_skip, shield="off"`` and with the same
   sampled rows and the default braking shield. ``data`` is current (``mj_forward`` untimed, as
   ``SafeActionWrapper`` does it); ``u`` is the env step's position targets.
 * mink: ``Configuration.update(data.qpos)`` (after copying the mocap box pose) plus
@@ -156,7 +156,7 @@ def main() -> None:
             obstacles,
             discretization="sampled",
             period_steps=frame_skip,
-            backup="none",
+            shield="off",
             **common,
         ),
         "shield": mjcbf.CBFFilter(
@@ -214,7 +214,7 @@ def main() -> None:
 
         label = {
             "continuous": "ours: continuous rows + QP (no shield)",
-            "sampled": 'ours: sampled rows + QP, backup="none"',
+            "sampled": 'ours: sampled rows + QP, shield="off"',
             "shield": "ours: sampled rows + QP + braking shield (default)",
         }[key]
         return Case(label, lambda: f.filter(data, u), before=before, kind=f"ours-{key}")
@@ -271,7 +271,7 @@ def main() -> None:
         "min_V": [],
         "ours_active": dict.fromkeys(filters, 0),
         "ours_feasible": dict.fromkeys(filters, 0),
-        "shield_backup": 0,
+        "shield_acted": 0,
         "mink_active_rows": [],
         "mink_as_is_rows": len(as_is.geom_id_pairs),
     }
@@ -339,7 +339,9 @@ def main() -> None:
                     stats["ours_active"][key] += bool(case.last.active)
                     stats["ours_feasible"][key] += bool(case.last.feasible)
                     if key == "shield":
-                        stats["shield_backup"] += case.last.backup_weight > 0.0
+                        stats["shield_acted"] += (
+                            case.last.shield is not None and case.last.shield.weight > 0.0
+                        )
                     prev_answer[key] = filters[key]._last_u
                 elif case.kind == "mink":
                     stats["mink_active_rows"].append(int(np.isfinite(case.last.h).sum()))
@@ -372,7 +374,7 @@ def main() -> None:
         "V_percentiles_m": {str(p): float(np.percentile(min_V, p)) for p in (0, 10, 50, 90, 100)},
         "ours_active_states": stats["ours_active"],
         "ours_feasible_states": stats["ours_feasible"],
-        "shield_backup_states": int(stats["shield_backup"]),
+        "shield_acted_states": int(stats["shield_acted"]),
         "mink_states_with_active_rows": int(sum(a > 0 for a in active)),
         "mink_mean_active_rows": float(np.mean(active)),
         "mink_pairs_on_env_model_as_is": stats["mink_as_is_rows"],
@@ -469,7 +471,7 @@ def markdown(r: dict[str, Any]) -> str:
         f"{s['states_V_below_1cm']}/{n} with V < 1 cm, {s['states_V_below_0']}/{n} with V < 0. "
         "Filter active (u changed): "
         + ", ".join(f"{k} {val}/{n}" for k, val in s["ours_active_states"].items())
-        + f"; shield moved the answer towards braking at {s['shield_backup_states']}/{n}. "
+        + f"; shield moved the answer towards braking at {s['shield_acted_states']}/{n}. "
         f"Mink rows active (finite h) at {s['mink_states_with_active_rows']}/{n} states, "
         f"{s['mink_mean_active_rows']:.2f} of 7 rows on average.",
         "",

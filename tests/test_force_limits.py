@@ -130,7 +130,7 @@ def test_the_filter_answers_inside_the_force_box(discretization: str) -> None:
         alpha=5.0,
         discretization=discretization,
         period_steps=5,
-        backup="none",
+        shield="off",
     )
     rng = np.random.default_rng(1)
     for _ in range(20):

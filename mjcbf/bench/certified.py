@@ -12,11 +12,11 @@ filter, on the same episodes:
   ``adversarial`` (full ctrl towards the nearest obstacle: u = hi · g/‖g‖∞, g = Bᵀ Jᵀ n, n the
   unit vector from the point to the centre);
 - starts: q uniform (within joint ranges), q̇ uniform in ±2 rad/s, drawn until the state is in the
-  braking shield's certified set (``CBFFilter.certify``, ``mjcbf.safety.backup``) of that env
+  braking shield's certified set (``CBFFilter.certify``, ``mjcbf.safety.shield``) of that env
   and control period; the acceptance rate is recorded. Every filter runs the same episodes;
 - filters: ``none``; ``continuous`` (the paper's CBF, ctrl bounded); ``sampled`` (the
-  sampled-data CBF without the shield: ``backup="none"``); ``sampled+limits`` (the sampled-data
-  CBF with the braking shield: ``backup="brake"``, the wrapper's default under ctrl bounds).
+  sampled-data CBF without the shield: ``shield="off"``); ``sampled+limits`` (the sampled-data
+  CBF with the braking shield: ``shield="on"``, the wrapper's default under ctrl bounds).
 
 V is recomputed from qpos by ``mj_kinematics`` after every physics step. The filter's time per
 control period is timed around ``SafeActionWrapper.filter_action``; the env's own ``step`` is
@@ -88,10 +88,10 @@ def point_of(case: Case) -> str:
 def filter_kwargs(name: str) -> dict[str, Any]:
     """SafeActionWrapper keywords of a filter row."""
     if name == "continuous":
-        return {"discretization": "continuous", "backup": "none"}
+        return {"discretization": "continuous", "shield": "off"}
     if name == "sampled":
-        return {"discretization": "sampled", "backup": "none"}
-    return {"discretization": "sampled", "backup": "brake"}
+        return {"discretization": "sampled", "shield": "off"}
+    return {"discretization": "sampled", "shield": "on"}
 
 
 @dataclass(frozen=True)
@@ -233,7 +233,7 @@ def run_episode(start: Start, filter_name: str, duration: float) -> dict[str, An
     n_ctrl = round(duration / (dt * n_sub))
     V = np.empty(n_ctrl * n_sub)
     filter_ns = np.zeros(n_ctrl, dtype=np.int64)
-    active = infeasible = backup = 0
+    active = infeasible = shielded = 0
     correction = 0.0
     clock = time.perf_counter_ns
     for k in range(n_ctrl):
@@ -247,7 +247,7 @@ def run_episode(start: Start, filter_name: str, duration: float) -> dict[str, An
             assert result is not None
             active += int(result.active)
             infeasible += int(not result.feasible)
-            backup += int(result.backup_weight > 0.0)
+            shielded += int(result.shield is not None and result.shield.weight > 0.0)
             correction += result.correction
         data.ctrl[:] = u
         for j in range(k * n_sub, (k + 1) * n_sub):
@@ -264,7 +264,7 @@ def run_episode(start: Start, filter_name: str, duration: float) -> dict[str, An
         "violation_steps": int(np.count_nonzero(violating)),
         "min_V_m": float(V.min()),
         "active_steps": active,
-        "backup_steps": backup,
+        "shield_steps": shielded,
         "infeasible_steps": infeasible,
         "correction_sum": correction,
         "filter_us_median": float(np.median(filter_ns)) / 1e3 if wrapper is not None else None,
@@ -328,7 +328,7 @@ def aggregate(
         "infeasible_steps": sum(r["infeasible_steps"] for r in runs) if filtered else None,
         "infeasible_episodes": sum(r["infeasible_steps"] > 0 for r in runs) if filtered else None,
         "intervention_rate": active / n_ctrl if filtered else None,
-        "backup_rate": sum(r["backup_steps"] for r in runs) / n_ctrl if filtered else None,
+        "shield_rate": sum(r["shield_steps"] for r in runs) / n_ctrl if filtered else None,
         "mean_correction": (sum(r["correction_sum"] for r in runs) / active if active else 0.0)
         if filtered
         else None,

@@ -565,7 +565,7 @@ def our_cases(model: mujoco.MjModel, problems: dict[str, Problem]) -> list[Case]
             alpha=ALPHA,
             ctrl_bounds="auto",
             discretization="sampled",
-            backup="none",  # the shield's cost depends on the state: see the env-step cases
+            shield="off",  # the shield's cost depends on the state: see the env-step cases
         )
         data = state_data(model, Q0, QD0)
         result = sampled.filter(data, u)
@@ -576,7 +576,7 @@ def our_cases(model: mujoco.MjModel, problems: dict[str, Problem]) -> list[Case]
                 "ours",
                 partial(sampled.filter, data, u),
                 problem=key,
-                info={"solver": result.solver, "discretization": "sampled", "backup": "none"},
+                info={"solver": result.solver, "discretization": "sampled", "shield": "off"},
             )
         )
     for key in ("P1", "P8"):
@@ -751,7 +751,7 @@ class EnvStepCase:
     filter is inactive on the approach and active while it holds the tip on the boundary.
     """
 
-    def __init__(self, wrapper: str | None, backup: str = "none") -> None:
+    def __init__(self, wrapper: str | None, shield: str = "off") -> None:
         import gymnasium as gym
 
         import mjcbf
@@ -765,7 +765,7 @@ class EnvStepCase:
                 time_headway=TAU_D,
                 alpha=ALPHA,
                 discretization=wrapper,
-                backup=backup,
+                shield=shield,
             )
         self.env, self.wrapped = env, wrapper is not None
         base: Any = env.unwrapped
@@ -797,26 +797,26 @@ def env_cases() -> tuple[list[Case], list[EnvStepCase]]:
     """Raw and wrapped ``env.step``: sampled without and with the braking shield (the wrapper's
     default under ctrl bounds), and continuous."""
     cases, envs = [], []
-    for key, label, wrapper, backup in (
-        ("env_step_raw", "env.step, TwoLinkArm-v0 raw", None, "none"),
-        ("env_step_wrapped", "env.step, SafeActionWrapper (sampled, no shield)", "sampled", "none"),
+    for key, label, wrapper, shield in (
+        ("env_step_raw", "env.step, TwoLinkArm-v0 raw", None, "off"),
+        ("env_step_wrapped", "env.step, SafeActionWrapper (sampled, no shield)", "sampled", "off"),
         (
             "env_step_wrapped_shield",
             "env.step, SafeActionWrapper (sampled + braking shield, default)",
             "sampled",
-            "brake",
+            "on",
         ),
         (
             "env_step_wrapped_continuous",
             "env.step, SafeActionWrapper (continuous)",
             "continuous",
-            "none",
+            "off",
         ),
     ):
-        env = EnvStepCase(wrapper, backup)
+        env = EnvStepCase(wrapper, shield)
         info = {
             "wrapper": wrapper,
-            "backup": backup,
+            "shield": shield,
             "nominal": "PD kp=4, kd=2 to r=[-pi/2, 0], untimed",
         }
         cases.append(Case(key, label, "env", env.step, info=info, before_round=env.reset))

@@ -11,7 +11,7 @@ Configurations (rows), each at every control period of ``--periods`` (1, 5, 10, 
 - ``continuous``: the paper's CBF as built, ``SafeActionWrapper(discretization="continuous")``:
   dh̃/dt + α(h̃) ≥ 0 at the sample (Eq. 15), α(h̃) = h̃ [1/s], τ_d = 1.8 s;
 - ``sampled``: the sampled-data CBF (``discretization="sampled"``) without the braking shield
-  (``backup="none"``; the shield and its certified starts are ``--suite certified``);
+  (``shield="off"``; the shield and its certified starts are ``--suite certified``);
 - each filter ``torque-limited`` (actuators saturate at ±τ_nom = 40 N m, the nominal policies'
   range, and the QP has those bounds) or ``unlimited`` (actuators saturate at ±800 N m, 20 x
   the nominal's range; ``saturated_steps`` in results.json counts the control steps at it).
@@ -168,7 +168,7 @@ def simulate(episode: Episode, config: Configuration) -> Trace:
             time_headway=TIME_HEADWAY,
             alpha=ALPHA,
             discretization=config.filter,
-            backup="none",
+            shield="off",
         )
         wrapper.reset(seed=episode.index)
     else:

@@ -8,7 +8,7 @@ box on a mocap body placed anew at every reset):
 - episodes i = 0 .. N−1: the env (``gymnasium.make(env_id).unwrapped``) is reset with seed
   s(i, t), t = 0, 1, ... (from ``np.random.SeedSequence(seed, spawn_key=(i, 0, t))``; the reset
   draws the obstacles' poses and a start) until the filter's ``certify()`` says the start is in
-  the braking shield's certified set (``mjcbf.safety.backup``); the acceptance rate is
+  the braking shield's certified set (``mjcbf.safety.shield``); the acceptance rate is
   accepted / tries;
 - policies, alternating (even i random, odd i adversarial): ``random`` (ctrl uniform in the
   action space, each held 0.1 s) and ``adversarial`` (position targets through the obstacle:
@@ -269,7 +269,7 @@ def simulate(
     n_sub = int(env.frame_skip)
     V = np.empty((n_ctrl * n_sub, 3))
     filter_ns = np.zeros(n_ctrl if wrapper is not None else 0, dtype=np.int64)
-    active = infeasible = backup = 0
+    active = infeasible = shielded = 0
     correction = 0.0
     clock, step, measure = time.perf_counter_ns, mujoco.mj_step, truth.measure
     for k in range(n_ctrl):
@@ -283,7 +283,7 @@ def simulate(
             assert result is not None
             active += int(result.active)
             infeasible += int(not result.feasible)
-            backup += int(result.backup_weight > 0.0)
+            shielded += int(result.shield is not None and result.shield.weight > 0.0)
             correction += float(result.correction)
         data.ctrl[:] = u
         for j in range(k * n_sub, (k + 1) * n_sub):
@@ -305,7 +305,7 @@ def simulate(
         else int(np.count_nonzero(v_limit < 0.0)),
         "limit_min_distance": None if not truth.joint_limits else float(v_limit.min()),
         "active_steps": active if wrapper is not None else None,
-        "backup_steps": backup if wrapper is not None else None,
+        "shield_steps": shielded if wrapper is not None else None,
         "infeasible_steps": infeasible if wrapper is not None else None,
         "correction_sum": correction if wrapper is not None else None,
         "filter_us_median": _percentile_us(filter_ns, 50),
@@ -453,7 +453,7 @@ def aggregate(
         "infeasible_steps": _sum(runs, "infeasible_steps"),
         "infeasible_episodes": sum(r["infeasible_steps"] > 0 for r in runs) if filtered else None,
         "active_rate": active / n_ctrl if active is not None else None,
-        "backup_rate": (_sum(runs, "backup_steps") or 0) / n_ctrl if filtered else None,
+        "shield_rate": (_sum(runs, "shield_steps") or 0) / n_ctrl if filtered else None,
         "mean_correction": (sum(r["correction_sum"] for r in runs) / active if active else 0.0)
         if filtered
         else None,
@@ -545,7 +545,7 @@ def plot_min_V(episodes: Sequence[dict[str, Any]], path: Path) -> None:
     """Each episode's min V under each filter (symlog axis; markers by policy)."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(8.0, 4.0))
+    fig = Figure(figsize=(10.0, 4.0))
     ax = fig.subplots()
     colors = {"none": "tab:red", "sampled+limits": "tab:blue"}
     markers = {"random": ".", "adversarial": "x"}
@@ -565,7 +565,7 @@ def plot_min_V(episodes: Sequence[dict[str, Any]], path: Path) -> None:
     ax.set_xlabel("episode")
     ax.set_ylabel("episode min V [m] (< 0: inside)")
     ax.set_title("Whole body from certified starts: each episode's closest approach")
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 

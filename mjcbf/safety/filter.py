@@ -12,7 +12,6 @@ from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidActionError, InvalidParameterError
 from mjcbf.safety import kernels
-from mjcbf.safety.backup import BrakingShield, Certificate
 from mjcbf.safety.barriers import (
     BarrierRow,
     HalfSpace,
@@ -50,13 +49,14 @@ from mjcbf.safety.qp import (
     row_slack,
 )
 from mjcbf.safety.sampled import LINEARIZATION_MARGIN, OnePeriodPrediction
+from mjcbf.safety.shield import BrakingShield, Certificate, ShieldResult
 from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
 Alpha = float | Callable[[float], float]
 MultiRowSolver = DaqpQP | OsqpQP | QpsolversQP
 DISCRETIZATIONS = ("continuous", "sampled")
-BACKUPS = ("auto", "brake", "none")
+SHIELDS = ("auto", "on", "off")
 _RELINEARIZE = 1e-3  # [ctrl units] re-linearize the sampled-data rows when u moved further
 
 
@@ -66,19 +66,21 @@ class FilterResult(NamedTuple):
     Attributes:
         u: Applied ctrl (always finite) [ctrl units]. Shape (nu,).
         active: True when u differs from the nominal action.
-        h: min over obstacles of h̃ = V + τ_d V̇ (Eq. 8) at the call [m].
-        V: min over obstacles of the distance to the surface [m].
+        h: min over the barriers of h̃ = V + τ_d V̇ (Eq. 8) at the call [m].
+        V: min over the barriers of the distance to the surface [m].
         correction: ‖u − û‖ [ctrl units].
-        feasible: False when no u within the bounds satisfies every CBF row.
-        status: "nominal" (û already safe), "filtered", or "infeasible".
+        feasible: True when u keeps the filter's guarantee for the coming control period: its
+            rows hold within the ctrl box, or, with the braking shield, u leads to a certified
+            state (the rows alone may then be missed: ``slack`` > 0). False: the best effort.
+        status: "nominal" (û already safe), "filtered" (u differs from û and is feasible), or
+            "infeasible".
         slack: max over rows of b − L u ≥ 0: how far the rows are missed [m/s].
         solver: The solver that produced u.
-        backup_weight: λ of the braking shield (0: the QP's answer, 1: the braking controller;
-            see ``mjcbf.safety.backup``). With the shield, ``feasible`` means u is certified
-            (the state it leads to can still be braked to rest safely) and ``status`` is
-            "backup" when λ > 0; ``slack`` > 0 still tells when the h̃ rows were missed.
         nearest: The barrier of least V at the call (``CBFFilter.clearance.names``: an obstacle,
             "robot geom|obstacle geom", or "joint:lo"/"joint:hi").
+        shield: What the braking shield did (``mjcbf.safety.shield.ShieldResult``: its weight λ,
+            0 = the QP's answer, 1 = the braking plan, and whether u is certified), or None
+            without the shield.
     """
 
     u: Array
@@ -90,8 +92,8 @@ class FilterResult(NamedTuple):
     status: str
     slack: float
     solver: str
-    backup_weight: float = 0.0
     nearest: str = ""
+    shield: ShieldResult | None = None
 
 
 def _alpha_function(alpha: Alpha) -> Callable[[float], float]:
@@ -141,10 +143,10 @@ class CBFFilter:
             "sampled" (h̃(x_{k+1}(u)) ≥ h̃ − T α(h̃) on MuJoCo's own prediction of the next
             control period, see ``mjcbf.safety.sampled``).
         period_steps: Physics steps per control period T (the env's frame skip), for "sampled".
-        backup: "auto" (the braking shield of ``mjcbf.safety.backup`` when the discretization
-            is "sampled" and ctrl is bounded: the answer is moved towards a braking controller
-            whenever the state it leads to could not be braked to rest safely), "brake" (the
-            shield whenever "sampled"), or "none".
+        shield: The braking shield of ``mjcbf.safety.shield``: "auto" (on when the
+            discretization is "sampled" and ctrl is bounded: the answer is moved towards a
+            braking controller whenever the state it leads to could not be braked to rest
+            safely), "on" (whenever "sampled"), or "off".
         self_collision: Also keep the robot's geoms apart, the pairs MuJoCo would collide.
         joint_limits: Also keep every limited hinge and slide joint inside its range.
     """
@@ -160,7 +162,7 @@ class CBFFilter:
         solver: str = "auto",
         discretization: str = "continuous",
         period_steps: int = 1,
-        backup: str = "auto",
+        shield: str = "auto",
         *,
         robot: Robot | None = None,
         self_collision: bool = False,
@@ -197,13 +199,13 @@ class CBFFilter:
                 f"period_steps must be an integer >= 1, got {period_steps!r}"
             )
         self.discretization = discretization
-        if backup not in BACKUPS:
+        if shield not in SHIELDS:
             raise InvalidParameterError(
-                f"backup must be one of {', '.join(BACKUPS)}, got {backup!r}"
+                f"shield must be one of {', '.join(SHIELDS)}, got {shield!r}"
             )
-        if backup == "brake" and discretization != "sampled":
+        if shield == "on" and discretization != "sampled":
             raise InvalidParameterError(
-                "backup='brake' needs discretization='sampled' (the shield simulates the held "
+                "shield='on' needs discretization='sampled' (the shield simulates the held "
                 f"action over the control period), got discretization={discretization!r}"
             )
         self.period = float(model.opt.timestep) * int(period_steps)  # T [s]
@@ -213,7 +215,7 @@ class CBFFilter:
             else None
         )
         use_shield = discretization == "sampled" and (
-            backup == "brake" or (backup == "auto" and self.box.bounded)
+            shield == "on" or (shield == "auto" and self.box.bounded)
         )
         self.shield = (
             BrakingShield(model, self.dynamics, self.clearance, self.box, int(period_steps))
@@ -262,7 +264,7 @@ class CBFFilter:
         if self.shield is None:
             raise InvalidParameterError(
                 "certify() needs the braking shield: discretization='sampled' with bounded ctrl "
-                "(or backup='brake')"
+                "(or shield='on')"
             )
         return self.shield.certify(data)
 
@@ -371,21 +373,21 @@ class CBFFilter:
         return result if self.shield is None else self._shielded(data, u_hat, result)
 
     def _shielded(self, data: mujoco.MjData, u_hat: Array, result: FilterResult) -> FilterResult:
-        """The QP's answer through the braking shield (``mjcbf.safety.backup``)."""
+        """The QP's answer through the braking shield (``mjcbf.safety.shield``)."""
         assert self.shield is not None
         shielded = self.shield.shield(data, result.u)
-        if shielded.backup_weight == 0.0:
+        if shielded.weight == 0.0:
             # certified: safe even where the h̃ rows were missed (then slack > 0)
             status = result.status if result.feasible else "filtered"
-            return result._replace(feasible=True, status=status)
+            return result._replace(feasible=True, status=status, shield=shielded)
         correction = math.dist(shielded.u.tolist(), u_hat.tolist())
         return result._replace(
             u=shielded.u,
             active=correction > 0.0,
             correction=correction,
             feasible=shielded.certified,
-            status="backup" if shielded.certified else "infeasible",
-            backup_weight=shielded.backup_weight,
+            status="filtered" if shielded.certified else "infeasible",
+            shield=shielded,
         )
 
     def _filter_one_row(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:

@@ -56,7 +56,7 @@ class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any]):
         env: A ``SyncVectorEnv`` (or a vector wrapper of one) of MuJoCo envs with Box actions.
         obstacles: Sphere/HalfSpace keep-out regions, the same for every sub-env.
         **kwargs: ``point``, ``time_headway``, ``alpha``, ``ctrl_bounds``, ``solver``,
-            ``discretization``, ``backup``: as for :class:`SafeActionWrapper`.
+            ``discretization``, ``shield``: as for :class:`SafeActionWrapper`.
 
     Raises:
         TypeError: ``env`` is not a SyncVectorEnv (its sub-envs live in other processes: wrap

@@ -12,12 +12,12 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidActionError, UnsupportedModelError
-from mjcbf.safety.backup import Certificate
 from mjcbf.safety.barriers import Obstacle
 from mjcbf.safety.bounds import Bounds, resolve_ctrl_bounds
 from mjcbf.safety.filter import Alpha, CBFFilter, FilterResult
 from mjcbf.safety.geometry import Robot
 from mjcbf.safety.monitor import SafetyMonitor
+from mjcbf.safety.shield import Certificate
 
 Array = NDArray[np.float64]
 
@@ -28,9 +28,11 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
     The env's action must be its ``data.ctrl`` (as in Gymnasium's MuJoCo envs and ours). Each
     ``step``: check the action (shape, finite) before anything is simulated, clip it to the
     action space, ``mj_forward`` the current state, filter, step. ``info["cbf"]`` holds ``h``,
-    ``V`` (min over obstacles), ``active``, ``correction``, ``feasible``, ``status``,
-    ``nominal_action``; ``info["cost"]`` is 1.0 if V < 0 after any physics step of this env step
-    (V recomputed from qpos, Safety-Gymnasium's convention), else 0.0.
+    ``V`` (min over the barriers), ``active``, ``correction``, ``feasible``, ``status``,
+    ``slack``, ``nearest``, ``nominal_action``; with the braking shield, ``info["shield"]`` holds
+    its ``weight`` λ and whether the applied u is ``certified``; ``info["cost"]`` is 1.0 if V < 0
+    after any physics step of this env step (V recomputed from qpos, Safety-Gymnasium's
+    convention), else 0.0.
 
     Args:
         env: A Gymnasium env whose ``unwrapped`` has MuJoCo ``model`` and ``data``, Box actions.
@@ -40,9 +42,9 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         discretization: "sampled" (default: the condition on MuJoCo's prediction of the next
             control period, the env's ``frame_skip`` physics steps) or "continuous" (the paper's
             condition at the sample only, which lets h̃ drift between samples).
-        backup: "auto" (default: the braking shield whenever the ctrl is bounded, so that the
-            filter stays feasible under the ctrl range; see ``mjcbf.safety.backup``), "brake"
-            or "none"; as for :class:`CBFFilter`.
+        shield: "auto" (default: the braking shield whenever the ctrl is bounded, so that the
+            filter stays feasible under the ctrl range; see ``mjcbf.safety.shield``), "on" or
+            "off"; as for :class:`CBFFilter`. It reports in ``info["shield"]``.
     """
 
     def __init__(
@@ -55,7 +57,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         ctrl_bounds: Bounds = "auto",
         solver: str = "auto",
         discretization: str = "sampled",
-        backup: str = "auto",
+        shield: str = "auto",
         *,
         robot: Robot | None = None,
         self_collision: bool = False,
@@ -93,7 +95,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             solver=solver,
             discretization=discretization,
             period_steps=int(getattr(base, "frame_skip", 1)),
-            backup=backup,
+            shield=shield,
             robot=robot,
             self_collision=self_collision,
             joint_limits=joint_limits,
@@ -131,7 +133,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
 
     def certify(self) -> Certificate:
         """Whether the env's current state is in the filter's certified set (its braking
-        rollout reaches rest safely, ``mjcbf.safety.backup``); nothing is changed."""
+        rollout reaches rest safely, ``mjcbf.safety.shield``); nothing is changed."""
         mujoco.mj_forward(self.model, self.data)
         return self.cbf.certify(self.data)
 
@@ -181,11 +183,17 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             "feasible": result.feasible,
             "status": result.status,
             "slack": result.slack,
-            "backup_weight": result.backup_weight,
             "nearest": result.nearest,
             "nominal_action": nominal_action,
         }
-        return {"cbf": cbf, "cost": 1.0 if self._step_min_V < 0.0 else 0.0}
+        info: dict[str, Any] = {"cbf": cbf, "cost": 1.0 if self._step_min_V < 0.0 else 0.0}
+        if self.cbf.shield is not None:  # the shield's own report
+            shield = result.shield
+            info["shield"] = {
+                "weight": 0.0 if shield is None else shield.weight,
+                "certified": shield is not None and shield.certified,
+            }
+        return info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         nominal = self.check_action(action)

@@ -1,4 +1,4 @@
-"""The braking shield (mjcbf.safety.backup): certified set, forward invariance, no violation under
+"""The braking shield (mjcbf.safety.shield): certified set, forward invariance, no violation under
 torque limits from certified states, on our arm at 20 ms and on Reacher-v5."""
 
 # ruff: noqa: I001
@@ -17,7 +17,7 @@ from mjcbf import SafeActionWrapper, Sphere
 from mjcbf.bench import certified
 from mjcbf.envs.two_link_arm import TwoLinkArmEnv
 from mjcbf.errors import InvalidParameterError
-from mjcbf.safety.backup import MARGIN
+from mjcbf.safety.shield import MARGIN
 from mjcbf.safety.filter import CBFFilter
 from mjcbf.safety.dynamics import PointDynamics
 from mjcbf.safety.monitor import SafetyMonitor
@@ -37,8 +37,8 @@ def _arm(gear: float = 40.0, gravity: float = 0.0, frame_skip: int = 20) -> TwoL
     return env
 
 
-def _wrap(env: TwoLinkArmEnv, backup: str = "brake") -> SafeActionWrapper:
-    return SafeActionWrapper(env, OBSTACLE, backup=backup)
+def _wrap(env: TwoLinkArmEnv, shield: str = "on") -> SafeActionWrapper:
+    return SafeActionWrapper(env, OBSTACLE, shield=shield)
 
 
 @pytest.mark.parametrize(
@@ -80,19 +80,20 @@ def test_certified_states_stay_certified_along_the_closed_loop() -> None:
     start = certified.draw_start(certified.Case("arm", 20), seed=0, index=1, duration=1.0)
     assert start.policy == "adversarial"
     env = certified.make_env(start.case, start.gravity)
-    wrapper = SafeActionWrapper(env, start.spheres(), backup="brake")
+    wrapper = SafeActionWrapper(env, start.spheres(), shield="on")
     wrapper.reset(seed=1)
     env.set_state(np.array(start.qpos), np.array(start.qvel))
     assert wrapper.certify().certified
     policy = certified.nominal_policy(start, env, "end_effector")
-    backups = 0
+    acted = 0
     for k in range(50):
         mujoco.mj_forward(env.model, env.data)
         _, _, _, _, info = wrapper.step(policy(0.02 * k, env.data))
         assert info["cbf"]["feasible"] and info["cost"] == 0.0
-        backups += info["cbf"]["backup_weight"] > 0.0
+        acted += info["shield"]["weight"] > 0.0
+        assert info["shield"]["certified"] == info["cbf"]["feasible"]
         assert wrapper.certify().certified
-    assert backups > 0  # the shield did act on this run
+    assert acted > 0  # the shield did act on this run
 
 
 def test_braking_from_a_settled_certificate_never_reaches_the_obstacle() -> None:
@@ -150,7 +151,7 @@ def test_from_an_uncertified_state_the_filter_says_so_and_brakes() -> None:
     u = wrapper.action(np.array([-1.0, 0.0]))
     result = wrapper.last_result
     assert result is not None and not result.feasible and result.status == "infeasible"
-    assert np.all(np.isfinite(u)) and result.backup_weight == 1.0
+    assert np.all(np.isfinite(u)) and result.shield is not None and result.shield.weight == 1.0
     assert u[0] > 0.0  # braking: against q̇₁ < 0
 
 
@@ -167,17 +168,17 @@ def test_far_from_the_obstacle_the_nominal_passes_unchanged() -> None:
 def test_the_wrapper_shields_by_default_only_under_ctrl_bounds() -> None:
     env = _arm()
     assert SafeActionWrapper(env, OBSTACLE).cbf.shield is not None
-    assert SafeActionWrapper(env, OBSTACLE, backup="none").cbf.shield is None
+    assert SafeActionWrapper(env, OBSTACLE, shield="off").cbf.shield is None
     unbounded = CBFFilter(env.model, OBSTACLE, ctrl_bounds=None, discretization="sampled")
     assert unbounded.shield is None
 
 
-def test_bad_backup_options_are_refused() -> None:
+def test_bad_shield_options_are_refused() -> None:
     env = _arm()
-    with pytest.raises(InvalidParameterError, match="backup must be one of auto, brake, none"):
-        CBFFilter(env.model, OBSTACLE, discretization="sampled", backup="yes")
+    with pytest.raises(InvalidParameterError, match="shield must be one of auto, on, off"):
+        CBFFilter(env.model, OBSTACLE, discretization="sampled", shield="yes")
     with pytest.raises(InvalidParameterError, match="needs discretization='sampled'"):
-        CBFFilter(env.model, OBSTACLE, backup="brake")
+        CBFFilter(env.model, OBSTACLE, shield="on")
     with pytest.raises(InvalidParameterError, match="certify\\(\\) needs the braking shield"):
         CBFFilter(env.model, OBSTACLE).certify(env.data)
 

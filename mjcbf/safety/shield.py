@@ -1,4 +1,5 @@
-"""Torque limits without losing feasibility: a braking backup controller and its certified set.
+"""The braking shield: torque limits without losing feasibility, by a braking controller and the
+set of states it certifies.
 
 Under ctrl bounds the time-headway CBF (Eq. 8) is not a valid CBF: a state can satisfy h̃ ≥ 0 and
 still be moving too fast for the bounded torques to stop the point before V = 0 (measured: the
@@ -78,12 +79,12 @@ class ShieldResult(NamedTuple):
 
     Attributes:
         u: The applied ctrl [ctrl units]. Shape (nu,).
-        backup_weight: λ: 0 = the candidate itself, 1 = the braking plan's ctrl.
+        weight: λ: 0 = the candidate itself, 1 = the braking plan's ctrl.
         certified: True when u leads to a certified state with V ≥ ε on the way.
     """
 
     u: Array
-    backup_weight: float
+    weight: float
     certified: bool
 
 
@@ -234,7 +235,7 @@ class BrakingShield:
         if not known:
             if not self._rollout_from(self._start).certified:
                 self._certified_next[:] = np.nan
-                return ShieldResult(u=self._held.copy(), backup_weight=1.0, certified=False)
+                return ShieldResult(u=self._held.copy(), weight=1.0, certified=False)
             self._phase = 0
         u_b = self._held.copy()
         lo_w, hi_w = 0.0, 1.0  # λ = lo_w fails, λ = hi_w passes
@@ -260,4 +261,4 @@ class BrakingShield:
         """Keep x_{k+1}(u) (left in ``_next``) and the plan's phase there."""
         self._certified_next[:] = self._next
         self._phase = phase
-        return ShieldResult(u=u, backup_weight=weight, certified=True)
+        return ShieldResult(u=u, weight=weight, certified=True)
