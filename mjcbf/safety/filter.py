@@ -65,10 +65,11 @@ class FilterResult(NamedTuple):
 
     Attributes:
         u: Applied ctrl (always finite) [ctrl units]. Shape (nu,).
-        active: True when u differs from the nominal action.
+        active: True when u differs from the nominal action (with force-limited actuators: from
+            the nominal clipped to the state's ctrl box, which gives the same forces now).
         h: min over the barriers of h̃ = V + τ_d V̇ (Eq. 8) at the call [m].
         V: min over the barriers of the distance to the surface [m].
-        correction: ‖u − û‖ [ctrl units].
+        correction: ‖u − û‖ [ctrl units] (û as for ``active``).
         feasible: True when u keeps the filter's guarantee for the coming control period: its
             rows hold within the ctrl box, or, with the braking shield, u leads to a certified
             state (the rows alone may then be missed: ``slack`` > 0). False: the best effort.
@@ -358,6 +359,10 @@ class CBFFilter:
         # Sampled-data rows are linearized where the answer is expected: at the previous answer
         # (the filter's answer moves little between control periods), else at û clipped.
         lo, hi = self._box_at(data)
+        # With force limits, û is first clipped to the state's box: the ctrl that gives û's
+        # (clamped) actuator forces now. The QP stays closest to that, and a saturating nominal
+        # alone is no intervention.
+        u_hat = self._clip(u_hat, lo, hi) if self.box.moves else u_hat
         u_ref = self._clip(u_hat if self._last_u is None else self._last_u, lo, hi)
         qp, headways = self.build_qp(data, u_hat, u_ref)
         solution = self._solve(qp)
