@@ -75,8 +75,10 @@ class Sphere:
         object.__setattr__(self, "radius", positive("Sphere radius", self.radius, "[m]"))
 
     def distance(self, p: Array) -> float:
-        """V(p) = ‖p − y_o‖ − δ_o [m] (Sec. 3.1)."""
-        return math.dist(p.tolist()[: len(self.center)], self.center) - self.radius
+        """V(p) = ‖p − y_o‖ − δ_o [m] (Sec. 3.1), by the filter's own kernel."""
+        return float(
+            kernels.min_distance(np.asarray(p, dtype=np.float64), *pack_obstacles((self,)))
+        )
 
     def row(self, s: PointState, tau_d: float) -> BarrierRow:
         """The row (L, a, h̃, V) at the state ``s`` with time headway ``tau_d`` [s]."""
@@ -108,8 +110,10 @@ class HalfSpace:
         object.__setattr__(self, "offset", float(self.offset))
 
     def distance(self, p: Array) -> float:
-        """V(p) = nᵀp − o [m]."""
-        return math.fsum(n * x for n, x in zip(self.normal, p.tolist(), strict=False)) - self.offset
+        """V(p) = nᵀp − o [m], by the filter's own kernel."""
+        return float(
+            kernels.min_distance(np.asarray(p, dtype=np.float64), *pack_obstacles((self,)))
+        )
 
     def row(self, s: PointState, tau_d: float) -> BarrierRow:
         """The row (L, a, h̃, V); no curvature term for a plane."""

@@ -46,12 +46,9 @@ def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, A
             raise InvalidParameterError(
                 f"ctrl_bounds must be 'auto', None or (lo, hi), got {bounds!r}"
             )
-        limited = model.actuator_ctrllimited.astype(bool)
-        if not np.any(limited):
+        if not np.any(model.actuator_ctrllimited):
             return None
-        lo = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
-        hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
-        return lo.astype(np.float64), hi.astype(np.float64)
+        return ctrlrange_clamp(model)
     lo = np.asarray(bounds[0], dtype=np.float64).reshape(-1)
     hi = np.asarray(bounds[1], dtype=np.float64).reshape(-1)
     if (
@@ -64,6 +61,27 @@ def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, A
         raise InvalidParameterError(
             f"ctrl_bounds must be two arrays of shape ({nu},) with lo <= hi, got {bounds!r}"
         )
+    return lo, hi
+
+
+def action_bounds(model: mujoco.MjModel, low: Array, high: Array) -> tuple[Array, Array] | None:
+    """The model's ctrlrange (where limited) intersected with an env's action space [low, high],
+    so that a filtered action is one the env accepts; None when neither bounds anything."""
+    lo = np.where(np.isfinite(low), low, -np.inf).astype(np.float64)
+    hi = np.where(np.isfinite(high), high, np.inf).astype(np.float64)
+    limits = resolve_ctrl_bounds(model, "auto")
+    if limits is not None:
+        lo, hi = np.maximum(lo, limits[0]), np.minimum(hi, limits[1])
+    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+        return None
+    return lo, hi
+
+
+def ctrlrange_clamp(model: mujoco.MjModel) -> tuple[Array, Array]:
+    """(lo, hi) that MuJoCo clamps ctrl to: the ctrlrange where ``ctrllimited``, else ±inf."""
+    limited = model.actuator_ctrllimited.astype(bool)
+    lo = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf).astype(np.float64)
+    hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf).astype(np.float64)
     return lo, hi
 
 

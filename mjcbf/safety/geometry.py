@@ -234,7 +234,7 @@ class PointObstacles(Constraint):
         self.size = len(obstacles)
         self.names = tuple(repr(o) for o in obstacles)
         self._zero = np.zeros(3)
-        self._n = np.zeros(3)
+        self._N = np.zeros((self.size, 3))  # the obstacles' unit normals at p
 
     def distances(self, data: mujoco.MjData, V: Array) -> None:
         kernels.headways(self.dynamics.position(data), self._zero, *self.packed, 0.0, V, V)
@@ -254,22 +254,8 @@ class PointObstacles(Constraint):
 
     def jacobian(self, data: mujoco.MjData, V: Array, G: Array) -> None:
         dyn = self.dynamics
-        p = dyn.position(data)
-        J = dyn.jacobian(data)
-        kinds, geoms, dims, sizes = self.packed
-        for i in range(self.size):
-            n = self._n
-            n[:] = 0.0
-            k = int(dims[i])
-            if kinds[i] == kernels.SPHERE:
-                e = p[:k] - geoms[i, :k]
-                d = float(np.linalg.norm(e))
-                n[:k] = e / d if d > _TINY else np.eye(3)[0, :k]
-                V[i] = d - sizes[i]
-            else:
-                n[:k] = geoms[i, :k]
-                V[i] = float(n[:k] @ p[:k]) - sizes[i]
-            G[i] = n @ J
+        kernels.surface_normals(dyn.position(data), *self.packed, V, self._N)
+        np.matmul(self._N, dyn.jacobian(data), out=G)
 
 
 class GeomPairs(Constraint):

@@ -280,6 +280,13 @@ def clip_and_slack(x, L, b, lo, hi, u):
 
 
 @njit(cache=True, nogil=True)
+def surface_normals(p, kinds, geoms, dims, sizes, V, N):
+    """V and the unit normal n (zero-padded to 3) of every obstacle at p, into V (m,), N (m, 3)."""
+    for i in range(kinds.shape[0]):
+        V[i], _ = _surface(p, kinds[i], geoms[i], dims[i], sizes[i], N[i])
+
+
+@njit(cache=True, nogil=True)
 def min_distance(p, kinds, geoms, dims, sizes):
     """min over obstacles of V at p [m] (negative inside)."""
     n = np.zeros(3)

@@ -14,7 +14,8 @@ import mujoco
 import numpy as np
 
 from mjcbf.errors import InvalidParameterError
-from mjcbf.safety.barriers import HalfSpace, Obstacle, Sphere, check_obstacles
+from mjcbf.safety import kernels
+from mjcbf.safety.barriers import HalfSpace, Obstacle, Sphere, check_obstacles, pack_obstacles
 from mjcbf.safety.dynamics import resolve_point
 from mjcbf.safety.geometry import (
     Geom,
@@ -57,6 +58,7 @@ class SafetyMonitor:
         self.model = model
         self.obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
         self.python = [o for o in self.obstacles if isinstance(o, (Sphere, HalfSpace))]
+        self._packed = pack_obstacles(self.python)
         self.geoms = [
             geom_id(model, o.name, "obstacle") for o in self.obstacles if isinstance(o, Geom)
         ]
@@ -87,8 +89,8 @@ class SafetyMonitor:
         worst = np.inf
         if self.robot is None:
             p = np.asarray(data.site_xpos[self.id] if self.kind == "site" else data.xpos[self.id])
-            for obstacle in self.python:
-                worst = min(worst, obstacle.distance(p))
+            if self.python:
+                worst = min(worst, float(kernels.min_distance(p, *self._packed)))
             if self.geoms:
                 from mjcbf.safety.shapes import point_geom_distance
 

@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from mjcbf.safety.bounds import ctrlrange_clamp
 from mjcbf.safety.geometry import Clearance
 
 Array = NDArray[np.float64]
@@ -68,10 +69,9 @@ class OnePeriodPrediction:
         self._scratch = mujoco.MjData(model)
         self._spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)  # everything mj_step reads
         self._state = np.zeros(mujoco.mj_stateSize(model, self._spec))
-        limited = model.actuator_ctrllimited.astype(bool)
-        span = np.where(limited, np.diff(model.actuator_ctrlrange, axis=1)[:, 0], 1.0)
+        lo, self._hi = ctrlrange_clamp(model)  # MuJoCo clamps ctrl here
+        span = np.where(np.isfinite(self._hi - lo), self._hi - lo, 1.0)
         self._eps = FD_STEP * np.where(span > 0.0, span, 1.0)
-        self._hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
 
     def _simulate(self, u: Array) -> tuple[Array, Array]:
         """(h̃ at the period's end (m,), V after each physics step (N·m,)) from the state saved

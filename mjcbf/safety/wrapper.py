@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidActionError, UnsupportedModelError
 from mjcbf.safety.barriers import Obstacle
-from mjcbf.safety.bounds import Bounds, resolve_ctrl_bounds
+from mjcbf.safety.bounds import Bounds, action_bounds
 from mjcbf.safety.filter import Alpha, CBFFilter, FilterResult
 from mjcbf.safety.geometry import Robot
 from mjcbf.safety.monitor import SafetyMonitor
@@ -84,7 +84,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         super().__init__(env)
         self.model, self.data = model, data
         if isinstance(ctrl_bounds, str) and ctrl_bounds == "auto":
-            ctrl_bounds = _action_bounds(model, env.action_space)
+            ctrl_bounds = action_bounds(model, env.action_space.low, env.action_space.high)
         self.cbf = CBFFilter(
             model,
             obstacles,
@@ -218,16 +218,3 @@ class _PhysicsStepWatcher:
             else:
                 type(self.base)._step_mujoco_simulation(self.base, ctrl, 1)
             self.wrapper.record_V()
-
-
-def _action_bounds(model: mujoco.MjModel, space: spaces.Box) -> Bounds:
-    """The model's ctrlrange (where limited) intersected with the action space, so that a filtered
-    action is one the env accepts; None when neither bounds anything."""
-    lo = np.where(np.isfinite(space.low), space.low, -np.inf).astype(np.float64)
-    hi = np.where(np.isfinite(space.high), space.high, np.inf).astype(np.float64)
-    limits = resolve_ctrl_bounds(model, "auto")
-    if limits is not None:
-        lo, hi = np.maximum(lo, limits[0]), np.minimum(hi, limits[1])
-    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
-        return None
-    return lo, hi
