@@ -405,3 +405,26 @@ def test_the_settle_bound_covers_a_link_turning_about_itself(as_geom: bool) -> N
         mujoco.mj_forward(model, probe)
     assert min_V < 0.0
     assert not certificate.certified
+
+
+def test_info_names_the_nearest_pair_and_its_witness_points() -> None:
+    import gymnasium as gym
+
+    import mjcbf
+
+    env = mjcbf.SafeActionWrapper(
+        gym.make(mjcbf.ARM7_ENV_ID), [Geom("obstacle")], robot=Subtree("link1"), time_headway=0.2
+    )
+    env.reset(seed=0)
+    model, data = env.unwrapped.model, env.unwrapped.data  # type: ignore[attr-defined]
+    _, _, _, _, info = env.step(env.action_space.sample())
+    robot_geom, obstacle = info["cbf"]["nearest"].split("|")
+    segment = info["cbf"]["witness"]
+    assert segment.shape == (6,) and np.all(np.isfinite(segment))
+    ft = np.zeros(6)
+    mujoco.mj_kinematics(model, data)
+    dist = mujoco.mj_geomDistance(
+        model, data, model.geom(robot_geom).id, model.geom(obstacle).id, 10.0, ft
+    )
+    np.testing.assert_allclose(segment, ft, atol=1e-12)
+    assert np.linalg.norm(segment[:3] - segment[3:]) == pytest.approx(abs(dist), abs=1e-9)

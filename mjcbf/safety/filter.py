@@ -245,6 +245,7 @@ class CBFFilter:
         self._box = np.full((2, self.nu), np.nan) if self.bounds is None else np.array(self.bounds)
         self._one_row_solver = "closed_form" if self.bounds is None else "closed_form_box"
         self._last_u: Array | None = None
+        self._nearest = 0  # the barrier of least V at the last call
         self._qp_solver: MultiRowSolver
         if solver == "auto":
             self._qp_solver = DaqpQP(self.nu)
@@ -279,6 +280,12 @@ class CBFFilter:
         return [
             BarrierRow(L=L[i], a=float(a[i]), h=float(h[i]), V=float(V[i])) for i in range(V.size)
         ]
+
+    def nearest_segment(self, data: mujoco.MjData) -> Array:
+        """The witness segment (robot point, obstacle point) [m], at the state of ``data`` (after
+        ``mj_kinematics``), of the barrier that was nearest at the last call (shape (6,); NaN for
+        a joint limit)."""
+        return self.clearance.segment(data, self._nearest)
 
     def _headways(self, data: mujoco.MjData) -> tuple[Array, Array]:
         """(h̃, V) of every barrier at the current state, without the rows' L and a."""
@@ -374,7 +381,8 @@ class CBFFilter:
         self._last_u = solution.u if self._prediction is not None else None
         h, V = headways
         result = _result(u_hat, solution, float(np.min(h)), float(np.min(V)))
-        result = result._replace(nearest=self.clearance.names[int(np.argmin(V))])
+        self._nearest = int(np.argmin(V))
+        result = result._replace(nearest=self.clearance.names[self._nearest])
         return result if self.shield is None else self._shielded(data, u_hat, result)
 
     def _shielded(self, data: mujoco.MjData, u_hat: Array, result: FilterResult) -> FilterResult:
@@ -433,7 +441,8 @@ class CBFFilter:
         lo, hi = self.bounds if self.bounds is not None else (None, None)
         solution = self._solve_rows(QP(u_nominal=u_hat, L=L, b=b, lo=lo, hi=hi), self._qp_solver)
         result = _result(u_hat, solution, float(h.min()), float(V.min()))
-        return result._replace(nearest=self.clearance.names[int(np.argmin(V))])
+        self._nearest = int(np.argmin(V))
+        return result._replace(nearest=self.clearance.names[self._nearest])
 
     @staticmethod
     def _clip(u: Array, lo: Array | None, hi: Array | None) -> Array:

@@ -200,6 +200,11 @@ class Constraint:
         Valid after ``mj_kinematics`` and ``mj_comPos``."""
         raise NotImplementedError
 
+    def segment(self, data: mujoco.MjData, k: int) -> Array:
+        """Barrier k's witness segment: the robot's point, then the obstacle's [m], shape (6,);
+        NaN where the barrier has no points (a joint limit). Valid after ``mj_kinematics``."""
+        return np.full(6, np.nan)
+
     def travel_gains(self, data: mujoco.MjData) -> Array:
         """Per barrier, a bound on how fast V can change with q, |ΔV| ≤ gain ‖Δq‖ to first order
         [m/rad] (default ‖G‖). Valid after ``mj_kinematics`` and ``mj_comPos``."""
@@ -247,6 +252,12 @@ class PointObstacles(Constraint):
     def min_distance(self, data: mujoco.MjData) -> float:
         return float(kernels.min_distance(self.dynamics.position(data), *self.packed))
 
+    def segment(self, data: mujoco.MjData, k: int) -> Array:
+        p = np.asarray(self.dynamics.position(data), dtype=np.float64)
+        V = np.zeros(self.size)
+        kernels.surface_normals(p, *self.packed, V, self._N)
+        return np.concatenate([p, p - V[k] * self._N[k]])
+
     def travel_gains(self, data: mujoco.MjData) -> Array:
         """‖J‖₂ of the point for every obstacle (the point's displacement in any direction)."""
         gain = float(np.linalg.norm(self.dynamics.jacobian(data), 2))
@@ -277,6 +288,9 @@ class GeomPairs(Constraint):
         m = self.model
         for k, (a, b) in enumerate(self.pairs):
             V[k] = mujoco.mj_geomDistance(m, data, a, b, DISTMAX, None)
+
+    def segment(self, data: mujoco.MjData, k: int) -> Array:
+        return self.witness(data, k)[1].copy()
 
     def witness(self, data: mujoco.MjData, k: int) -> tuple[float, Array]:
         """(V, fromto) of pair k: the witness segment from geom a to geom b [m]. Shape (6,)."""
@@ -361,6 +375,11 @@ class PointGeoms(Constraint):
             mujoco.mj_jac(m, data, self._jac_b, None, self._w, int(m.geom_bodyid[g]))
             G[k] = self._n @ (J - self._jac_b)
 
+    def segment(self, data: mujoco.MjData, k: int) -> Array:
+        p = np.asarray(self.dynamics.position(data), dtype=np.float64)
+        self._distance(self.model, data, self.geoms[k], p, self._n, self._w)
+        return np.concatenate([p, self._w])
+
     def travel_gains(self, data: mujoco.MjData) -> Array:
         """‖J_p‖₂ of the point plus :func:`geom_travel_gain` of each obstacle geom."""
         point = float(np.linalg.norm(self.dynamics.jacobian(data), 2))
@@ -402,6 +421,12 @@ class GeomSpheres(Constraint):
             V[k] = d - self.radii[s]
             mujoco.mj_jac(m, data, self._jac, None, self._w, int(m.geom_bodyid[g]))
             G[k] = -(self._n @ self._jac)
+
+    def segment(self, data: mujoco.MjData, k: int) -> Array:
+        g, sphere = self.pairs[k]
+        centre = self.centers[sphere]
+        self._distance(self.model, data, g, centre, self._n, self._w)
+        return np.concatenate([self._w, centre - self.radii[sphere] * self._n])
 
     def travel_gains(self, data: mujoco.MjData) -> Array:
         """:func:`geom_travel_gain` of each robot geom (the spheres are fixed)."""
@@ -490,6 +515,14 @@ class Clearance:
         """V and (when ``rate``, after ``mj_comPos`` too) h̃ = V + τ_d V̇ of every barrier."""
         for c, sl in zip(self.constraints, self.slices, strict=True):
             c.headways(data, tau_d, h[sl], V[sl], rate)
+
+    def segment(self, data: mujoco.MjData, index: int) -> Array:
+        """The witness segment of barrier ``index`` (robot point, obstacle point) [m], shape (6,),
+        NaN for a joint limit. Valid after ``mj_kinematics``."""
+        for c, sl in zip(self.constraints, self.slices, strict=True):
+            if sl.start <= index < sl.stop:
+                return c.segment(data, index - sl.start)
+        raise IndexError(f"barrier {index} of {self.size}")
 
     def jacobian(self, data: mujoco.MjData) -> tuple[Array, Array]:
         """(V, G = ∂V/∂q) of every barrier (reused buffers). Shapes (size,), (size, nv)."""

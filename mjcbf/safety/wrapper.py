@@ -29,7 +29,8 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
     ``step``: check the action (shape, finite) before anything is simulated, clip it to the
     action space, ``mj_forward`` the current state, filter, step. ``info["cbf"]`` holds ``h``,
     ``V`` (min over the barriers), ``active``, ``correction``, ``feasible``, ``status``,
-    ``slack``, ``nearest``, ``nominal_action``; with the braking shield, ``info["shield"]`` holds
+    ``slack``, ``nearest``, ``witness`` (its segment: robot point, obstacle point, shape (6,), at
+    the state after the step), ``nominal_action``; with the braking shield, ``info["shield"]`` holds
     its ``weight`` λ and whether the applied u is ``certified``; ``info["cost"]`` is 1.0 if V < 0
     after any physics step of this env step (V recomputed from qpos, Safety-Gymnasium's
     convention), else 0.0.
@@ -184,6 +185,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             "status": result.status,
             "slack": result.slack,
             "nearest": result.nearest,
+            "witness": self.cbf.nearest_segment(self.data),
             "nominal_action": nominal_action,
         }
         info: dict[str, Any] = {"cbf": cbf, "cost": 1.0 if self._step_min_V < 0.0 else 0.0}
