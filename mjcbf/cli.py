@@ -11,10 +11,12 @@ from typing import TYPE_CHECKING
 
 from mjcbf.bench import BENCHMARKS
 from mjcbf.envs.scenarios import SCENARIOS
-from mjcbf.errors import MjcbfError
+from mjcbf.errors import InvalidParameterError, MjcbfError
 
 if TYPE_CHECKING:
-    from mjcbf.simulate import Run, RunConfig
+    from mjcbf.simulate import AnyRun, EnvConfig, RunConfig
+
+POLICIES = ("adversarial", "random")  # mjcbf.simulate.POLICIES (not imported: it loads mujoco)
 
 
 def _positive_float(text: str) -> float:
@@ -24,12 +26,46 @@ def _positive_float(text: str) -> float:
     return value
 
 
+ENV_ONLY = ("robot", "point", "obstacle", "policy", "seed")
+"""Options of an ``--env`` run that the paper's scenarios (fixed arm, obstacle and PD) refuse."""
+
+
 def _add_run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="paper")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default out/<scenario>)")
+    what = p.add_argument_group(
+        "what to run", "a paper scenario (--scenario, the default) or any registered env (--env)"
+    )
+    what.add_argument(
+        "--scenario", choices=sorted(SCENARIOS), default=None, help="a paper scenario (paper)"
+    )
+    what.add_argument(
+        "--env", default=None, metavar="ID", help="a Gymnasium MuJoCo env id, e.g. mjcbf/Arm7-v0"
+    )
+    what.add_argument(
+        "--robot", metavar="BODY", help="--env: keep every collision geom of BODY's subtree out"
+    )
+    what.add_argument("--point", metavar="SITE_OR_BODY", help="--env: or keep only this point out")
+    what.add_argument(
+        "--obstacle",
+        action="append",
+        metavar="GEOM",
+        help="--env: a geom of the model to keep out of (repeatable)",
+    )
+    what.add_argument(
+        "--policy",
+        choices=POLICIES,
+        default=None,
+        help="--env: the nominal policy (default adversarial: position targets or torques that "
+        "drive the robot into the first obstacle; random: uniform actions held 0.1 s)",
+    )
+    what.add_argument("--seed", type=int, default=None, help="--env: reset and policy seed (0)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default out/<name>)")
     p.add_argument("--duration", type=_positive_float, default=None, help="simulated time [s]")
-    p.add_argument("--time-headway", type=_positive_float, default=1.8, help="τ_d [s]")
-    p.add_argument("--alpha", type=_positive_float, default=1.0, help="γ of α(h̃) = γ h̃ [1/s]")
+    p.add_argument(
+        "--time-headway", type=_positive_float, default=None, help="τ_d [s] (1.8; --env: 0.2)"
+    )
+    p.add_argument(
+        "--alpha", type=_positive_float, default=None, help="γ of α(h̃) = γ h̃ [1/s] (1; --env: 10)"
+    )
     p.add_argument(
         "--discretization",
         choices=("sampled", "continuous"),
@@ -37,11 +73,11 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
         help="sampled: the CBF on MuJoCo's next state (default); continuous: the paper as printed",
     )
     p.add_argument(
-        "--backup",
-        choices=("none", "brake"),
-        default="none",
+        "--shield",
+        choices=("off", "on"),
+        default="off",
         help="the braking shield that keeps the filter feasible under torque limits "
-        "(default none: the paper's PD never nears the limits)",
+        "(default off: the paper's PD never nears the limits; on costs milliseconds per step)",
     )
     p.add_argument("--no-video", action="store_true", help="do not render video.mp4")
     p.add_argument("--no-plots", action="store_true", help="do not draw figures/*.png")
@@ -57,10 +93,14 @@ def build_parser() -> argparse.ArgumentParser:
         prog="mjcbf", description="Time-headway CBF safety filter for MuJoCo robots."
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    sim = sub.add_parser("simulate", help="run a paper scenario with (default) or without the CBF")
+    sim = sub.add_parser(
+        "simulate", help="run a paper scenario or an env with (default) or without the CBF"
+    )
     _add_run_options(sim)
-    sim.add_argument("--no-filter", action="store_true", help="nominal PD control only")
-    cmp_ = sub.add_parser("compare", help="run a scenario without and with the CBF, side by side")
+    sim.add_argument("--no-filter", action="store_true", help="nominal control only")
+    cmp_ = sub.add_parser(
+        "compare", help="run a scenario or an env without and with the CBF, side by side"
+    )
     _add_run_options(cmp_)
     bench = sub.add_parser("bench", help="the violation and speed benchmarks")
     bench_sub = bench.add_subparsers(dest="benchmark", required=True)
@@ -75,22 +115,74 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _config(args: argparse.Namespace, filtered: bool) -> RunConfig:
+def _check_mode(args: argparse.Namespace) -> None:
+    """--scenario or --env, with the options each takes (one-line errors, exit code 2)."""
+    if args.scenario is not None and args.env is not None:
+        raise InvalidParameterError("--scenario and --env are mutually exclusive: give one")
+    given = [f"--{name}" for name in ENV_ONLY if getattr(args, name) is not None]
+    if args.env is None:
+        if given:
+            verb = "needs" if len(given) == 1 else "need"
+            raise InvalidParameterError(
+                f"{', '.join(given)} {verb} --env (the paper's scenarios fix the arm, the "
+                "obstacle and the PD controller)"
+            )
+        args.scenario = args.scenario or "paper"
+        return
+    if (args.robot is None) == (args.point is None):
+        raise InvalidParameterError(
+            "--env needs the robot: --robot BODY (its subtree's collision geoms) or --point "
+            "SITE_OR_BODY, exactly one"
+        )
+    if not args.obstacle:
+        raise InvalidParameterError("--env needs at least one --obstacle GEOM")
 
-    from mjcbf.simulate import RunConfig
 
+def _config(args: argparse.Namespace, filtered: bool) -> RunConfig | EnvConfig:
+    from mjcbf.simulate import ENV_ALPHA, ENV_TIME_HEADWAY, EnvConfig, RunConfig
+
+    if args.env is not None:
+        return EnvConfig(
+            env_id=args.env,
+            obstacles=tuple(args.obstacle),
+            robot=args.robot,
+            point=args.point,
+            filtered=filtered,
+            duration=args.duration,
+            time_headway=ENV_TIME_HEADWAY if args.time_headway is None else args.time_headway,
+            alpha=ENV_ALPHA if args.alpha is None else args.alpha,
+            discretization=args.discretization,
+            shield=args.shield,
+            policy=args.policy or "adversarial",
+            seed=0 if args.seed is None else args.seed,
+        )
     return RunConfig(
         scenario=args.scenario,
         filtered=filtered,
         duration=args.duration,
-        time_headway=args.time_headway,
-        alpha=args.alpha,
+        time_headway=1.8 if args.time_headway is None else args.time_headway,
+        alpha=1.0 if args.alpha is None else args.alpha,
         discretization=args.discretization,
-        backup=args.backup,
+        shield=args.shield,
     )
 
 
-def _media(args: argparse.Namespace, runs: list[Run], out: Path) -> list[Path]:
+def _run(args: argparse.Namespace, filtered: bool) -> AnyRun:
+    from mjcbf.simulate import EnvConfig, run_env, run_scenario
+
+    config = _config(args, filtered)
+    if isinstance(config, EnvConfig):
+        return run_env(config, progress=not args.quiet)
+    return run_scenario(config, progress=not args.quiet)
+
+
+def _out(args: argparse.Namespace) -> Path:
+    if args.out is not None:
+        return Path(args.out)
+    return Path("out") / (args.scenario if args.env is None else args.env.replace("/", "-"))
+
+
+def _media(args: argparse.Namespace, runs: list[AnyRun], out: Path) -> list[Path]:
     """Video and figures for one run, or the side-by-side pair (unfiltered, filtered)."""
     written: list[Path] = []
     if not args.no_video:
@@ -112,21 +204,22 @@ def _media(args: argparse.Namespace, runs: list[Run], out: Path) -> list[Path]:
 
 
 def simulate(args: argparse.Namespace) -> int:
-    from mjcbf.simulate import run_scenario, save_run
+    from mjcbf.simulate import save_run
 
-    out = args.out or Path("out") / args.scenario
-    run = run_scenario(_config(args, not args.no_filter), progress=not args.quiet)
+    _check_mode(args)
+    out = _out(args)
+    run = _run(args, not args.no_filter)
     save_run(run, out)
     files = _media(args, [run], out)
     _report([run], [out / "summary.json", out / "trajectory.npz", *files])
     return 0
 
 
-def _report(runs: list[Run], paths: list[Path]) -> None:
+def _report(runs: list[AnyRun], paths: list[Path]) -> None:
     for run in runs:
         s = run.summary
         print(
-            f"{s['scenario']} {'filtered' if s['filter'] else 'unfiltered'}: "
+            f"{run.name} {'filtered' if s['filter'] else 'unfiltered'}: "
             f"min V = {s['min_V']:.6g} m, min h̃ = {s['min_h']:.6g} m, "
             f"violation steps = {s['violation_steps']} of {s['steps']}"
         )
@@ -135,14 +228,13 @@ def _report(runs: list[Run], paths: list[Path]) -> None:
 
 
 def compare(args: argparse.Namespace) -> int:
-    from mjcbf.simulate import run_scenario, save_run
+    from mjcbf.simulate import save_run
 
-    out = args.out or Path("out") / args.scenario
-    runs = []
-    for filtered, name in ((False, "unfiltered"), (True, "filtered")):
-        run = run_scenario(_config(args, filtered), progress=not args.quiet)
+    _check_mode(args)
+    out = _out(args)
+    runs = [_run(args, filtered) for filtered in (False, True)]  # both, before anything is written
+    for run, name in zip(runs, ("unfiltered", "filtered"), strict=True):
         save_run(run, out / name)
-        runs.append(run)
     files = _media(args, runs, out)
     _report(runs, [out / "unfiltered", out / "filtered", *files])
     return 0

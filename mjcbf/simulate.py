@@ -1,9 +1,12 @@
-"""Run a scenario of Sec. 5 (PD nominal control, with or without the CBF) and record every step."""
+"""Run a scenario of Sec. 5 (PD nominal control, with or without the CBF), or any registered
+Gymnasium MuJoCo env under a policy (:func:`run_env`), and record every physics step."""
 
 from __future__ import annotations
 
 import json
+import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,9 +18,12 @@ from tqdm import tqdm
 
 from mjcbf.envs.scenarios import Scenario, get_scenario
 from mjcbf.envs.two_link_arm import TwoLinkArmEnv
+from mjcbf.errors import InvalidParameterError, UnknownNameError, UnsupportedModelError
 from mjcbf.safety.barriers import Sphere
 from mjcbf.safety.controllers import PDController
 from mjcbf.safety.filter import CBFFilter
+from mjcbf.safety.geometry import Geom, GeomPairs, Subtree, resolve_robot
+from mjcbf.safety.monitor import SafetyMonitor
 from mjcbf.safety.wrapper import SafeActionWrapper
 from mjcbf.validate import positive
 
@@ -35,10 +41,10 @@ class RunConfig:
         duration: Simulated time [s]; None = the scenario's (60 s).
         time_headway: τ_d [s]. alpha: γ of α(h̃) = γ h̃ [1/s].
         discretization: "sampled" (default) or "continuous" (the paper's condition as printed).
-        backup: The braking shield (``mjcbf.safety.backup``): "none" by default here — the
+        shield: The braking shield (``mjcbf.safety.shield``): "off" by default here — the
             paper's set-up stays far inside the arm's ±100 N m (measured over 60 s: max |τ|
             0.2 N m in ``paper``, 9.1 N m in ``paper-vertical``), so the shield would never act
-            and only cost time; "brake" turns it on.
+            and only cost time; "on" turns it on.
     """
 
     scenario: str = "paper"
@@ -47,7 +53,7 @@ class RunConfig:
     time_headway: float = 1.8
     alpha: float = 1.0
     discretization: str = "sampled"
-    backup: str = "none"
+    shield: str = "off"
 
 
 @dataclass
@@ -60,6 +66,11 @@ class Run:
     summary: dict[str, Any]
     timestep: float
     env: TwoLinkArmEnv
+
+    @property
+    def name(self) -> str:
+        """The scenario's name (what the run is of, in labels and titles)."""
+        return self.scenario.name
 
 
 def run_scenario(config: RunConfig, progress: bool = True) -> Run:
@@ -90,7 +101,7 @@ def run_scenario(config: RunConfig, progress: bool = True) -> Run:
             time_headway=config.time_headway,
             alpha=config.alpha,
             discretization=config.discretization,
-            backup=config.backup,
+            shield=config.shield,
         )
         if config.filtered
         else base
@@ -161,8 +172,388 @@ def run_scenario(config: RunConfig, progress: bool = True) -> Run:
     return Run(scenario, config, rec, summary, dt, base)
 
 
-def save_run(run: Run, out: Path) -> None:
-    """Write ``summary.json`` and ``trajectory.npz`` (keys ``TRAJECTORY_KEYS``) into ``out``."""
+# --- any registered Gymnasium MuJoCo env --------------------------------------------------------
+ENV_TRAJECTORY_KEYS = (
+    "t",
+    "qpos",
+    "qvel",
+    "mocap_pos",
+    "mocap_quat",
+    "u_nominal",
+    "u",
+    "h",
+    "V",
+    "active",
+    "fromto",
+)
+"""Keys of an env run's ``trajectory.npz``, one row per physics step (see :func:`run_env`)."""
+
+POLICIES = ("adversarial", "random")
+ENV_TIME_HEADWAY, ENV_ALPHA = 0.2, 10.0  # [s], [1/s]: the defaults for an env run
+HOLD = 0.1  # [s] the random policy holds each action this long
+DEFAULT_ENV_DURATION = 2.0  # [s] when the env's spec has no episode length
+_POSITION_STEP = 1.0  # [rad or m] the Jacobian adversary's target offset for position servos
+_FAR = 1e6  # [m] distmax for the adversary's witness query: every pair is measured
+_TINY = 1e-9  # [m]
+
+Policy = Callable[[int, mujoco.MjData], Array]
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """How to run a registered Gymnasium MuJoCo env.
+
+    Attributes:
+        env_id: A registered id whose env is a MuJoCo env with Box actions (its ctrl), e.g.
+            "mjcbf/Arm7-v0" or "Reacher-v5".
+        obstacles: Names of the model's geoms to keep out of (``mjcbf.Geom``), at least one.
+        robot: A body: every collision geom of its subtree is kept out (``mjcbf.Subtree``).
+        point: Or a site or body: only that point is kept out. Exactly one of robot, point.
+        filtered: Filter the policy's action through ``SafeActionWrapper``.
+        duration: Simulated time [s]; None = the env's episode (``max_episode_steps`` control
+            steps of its spec), else :data:`DEFAULT_ENV_DURATION`.
+        time_headway: τ_d [s]. alpha: γ of α(h̃) = γ h̃ [1/s].
+        discretization: "sampled" (default) or "continuous".
+        shield: The braking shield, "off" (default) or "on" (or "auto"), as for the wrapper.
+        policy: "adversarial" or "random" (see :func:`make_policy`).
+        seed: Seed of the env's reset and of the random policy.
+    """
+
+    env_id: str
+    obstacles: tuple[str, ...]
+    robot: str | None = None
+    point: str | None = None
+    filtered: bool = True
+    duration: float | None = None
+    time_headway: float = ENV_TIME_HEADWAY
+    alpha: float = ENV_ALPHA
+    discretization: str = "sampled"
+    shield: str = "off"
+    policy: str = "adversarial"
+    seed: int = 0
+
+
+@dataclass
+class EnvRun:
+    """One simulated env run: the per-physics-step trajectory and the summary."""
+
+    config: EnvConfig
+    trajectory: dict[str, Array]
+    summary: dict[str, Any]
+    timestep: float
+    env: Any  # the unwrapped MuJoCo env (model, data; its state is the run's last)
+
+    @property
+    def name(self) -> str:
+        """The env id (what the run is of, in labels and titles)."""
+        return self.config.env_id
+
+
+AnyRun = Run | EnvRun
+
+
+def make_env(env_id: str) -> Any:
+    """``gymnasium.make(env_id).unwrapped``, checked to be a MuJoCo env with Box actions.
+
+    Raises:
+        UnknownNameError: No env is registered under ``env_id`` (one line, Gymnasium's reason).
+        UnsupportedModelError: The env is not a MuJoCo env with a Box action space of its ctrl.
+    """
+    import gymnasium as gym
+
+    import mjcbf  # noqa: F401  (registers the mjcbf/ ids)
+
+    try:
+        env = gym.make(env_id).unwrapped
+    except gym.error.Error as err:
+        reason = " ".join(str(err).split())
+        raise UnknownNameError(f"cannot make env {env_id!r}: {reason}") from err
+    model, data = getattr(env, "model", None), getattr(env, "data", None)
+    if not isinstance(model, mujoco.MjModel) or not isinstance(data, mujoco.MjData):
+        raise UnsupportedModelError(
+            f"env {env_id!r} is not a MuJoCo env (its unwrapped env has no mujoco.MjModel model "
+            "and mujoco.MjData data)"
+        )
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box) or space.shape != (model.nu,):
+        raise UnsupportedModelError(
+            f"env {env_id!r}'s actions must be its ctrl (a Box of shape ({model.nu},)), got {space}"
+        )
+    return env
+
+
+def _action_box(env: Any) -> tuple[Array, Array]:
+    space = env.action_space
+    return np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+
+
+def random_policy(env: Any, seed: int, n_ctrl: int) -> Policy:
+    """Actions uniform in the action space, each held :data:`HOLD` seconds, drawn from ``seed``."""
+    lo, hi = _action_box(env)
+    lo, hi = np.where(np.isfinite(lo), lo, -1.0), np.where(np.isfinite(hi), hi, 1.0)
+    period = float(env.model.opt.timestep) * int(env.frame_skip)
+    n_holds = math.ceil(n_ctrl * period / HOLD + 1e-9)
+    table = np.random.default_rng(seed).uniform(lo, hi, size=(n_holds, lo.size))
+
+    def policy(k: int, data: mujoco.MjData) -> Array:
+        return np.asarray(table[min(int(k * period / HOLD + 1e-9), n_holds - 1)])
+
+    return policy
+
+
+def towards_obstacle(
+    env: Any, obstacle: int, robot: tuple[int, ...] | None, point: str | None
+) -> Policy:
+    """The ctrl that pushes the robot towards geom ``obstacle``, at every control step.
+
+    The pushed point is the robot geoms' witness point nearest to the obstacle (``robot``), or
+    the point itself (``point``); n is the unit vector from it to the obstacle's witness point
+    (the geom's centre when they touch) and g = Jᵀ n its joint-space direction. Actuators on
+    joints get, scaled by s = gear sign · g_dof / ‖g‖∞: position servos (affine bias with
+    biasprm[1] < 0) the target q + :data:`_POSITION_STEP` · s, the others the middle of their
+    action range plus s times its half-width; every action is clipped to the action space.
+    """
+    from mjcbf.safety.dynamics import resolve_point
+    from mjcbf.safety.shapes import point_geom_distance
+
+    model = env.model
+    lo, hi = _action_box(env)
+    kind, pid = ("", -1) if point is None else resolve_point(model, point)
+    fromto, jac = np.zeros(6), np.zeros((3, model.nv))
+    normal_out, witness_out = np.zeros(3), np.zeros(3)
+    on_joint = (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT))
+    joint = [
+        int(model.actuator_trnid[a, 0]) if model.actuator_trntype[a] in on_joint else -1
+        for a in range(model.nu)
+    ]
+    position_like = [
+        model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_AFFINE
+        and model.actuator_biasprm[a, 1] < 0.0
+        for a in range(model.nu)
+    ]
+    mid = 0.5 * (np.where(np.isfinite(lo), lo, 0.0) + np.where(np.isfinite(hi), hi, 0.0))
+    half = 0.5 * np.where(np.isfinite(hi - lo), hi - lo, 2.0)
+
+    def push(data: mujoco.MjData) -> tuple[Array, Array, int]:
+        """(point pushed [m], unit direction to the obstacle, its body)."""
+        if robot is None:
+            p = data.site_xpos[pid] if kind == "site" else data.xpos[pid]
+            body = int(model.site_bodyid[pid]) if kind == "site" else pid
+            point_geom_distance(model, data, obstacle, np.asarray(p), normal_out, witness_out)
+            return np.array(p), -normal_out.copy(), body  # n points out of the obstacle
+        best, witness, other, body = math.inf, np.zeros(3), np.zeros(3), 0
+        for g in robot:
+            d = mujoco.mj_geomDistance(model, data, g, obstacle, _FAR, fromto)
+            if d < best:
+                best, body = d, int(model.geom_bodyid[g])
+                witness, other = fromto[:3].copy(), fromto[3:].copy()
+        gap = other - witness
+        norm = float(np.linalg.norm(gap))
+        if norm <= _TINY:
+            gap, norm = data.geom_xpos[obstacle] - witness, float(np.linalg.norm(gap))
+        return witness, gap / max(norm, _TINY), body
+
+    def policy(k: int, data: mujoco.MjData) -> Array:
+        p, n, body = push(data)
+        mujoco.mj_jac(model, data, jac, None, p, body)
+        g_q = jac.T @ n
+        scale = float(np.max(np.abs(g_q))) or 1.0
+        u = mid.copy()
+        for a, j in enumerate(joint):
+            if j < 0:
+                continue
+            s = float(np.sign(model.actuator_gear[a, 0])) * g_q[model.jnt_dofadr[j]] / scale
+            if position_like[a]:
+                u[a] = data.qpos[model.jnt_qposadr[j]] + _POSITION_STEP * s
+            else:
+                u[a] = mid[a] + half[a] * s
+        return np.asarray(np.clip(u, lo, hi))
+
+    return policy
+
+
+def make_policy(config: EnvConfig, env: Any, robot: tuple[int, ...] | None, n_ctrl: int) -> Policy:
+    """The nominal policy of an env run, from the env's state after its reset.
+
+    "adversarial": the constant position targets ``env.reaching_pose(c)`` (c the centre of the
+    first obstacle geom), clipped to the action space, when the env has ``reaching_pose``;
+    otherwise :func:`towards_obstacle`. "random": :func:`random_policy` from ``config.seed``.
+    """
+    if config.policy == "random":
+        return random_policy(env, config.seed, n_ctrl)
+    model, data = env.model, env.data
+    mujoco.mj_forward(model, data)
+    obstacle = model.geom(config.obstacles[0]).id
+    reaching_pose = getattr(env, "reaching_pose", None)
+    if callable(reaching_pose):
+        lo, hi = _action_box(env)
+        target = np.clip(np.asarray(reaching_pose(data.geom_xpos[obstacle].copy())), lo, hi)
+        return lambda k, d: target
+    return towards_obstacle(env, obstacle, robot, config.point)
+
+
+def _check_env_config(config: EnvConfig) -> None:
+    if (config.robot is None) == (config.point is None):
+        raise InvalidParameterError(
+            "give the robot as robot= (a body: its subtree's collision geoms) or point= (a site "
+            f"or body), exactly one; got robot={config.robot!r}, point={config.point!r}"
+        )
+    if not config.obstacles:
+        raise InvalidParameterError("give at least one obstacle geom (obstacles=)")
+    if config.policy not in POLICIES:
+        raise InvalidParameterError(
+            f"policy must be one of {', '.join(POLICIES)}, got {config.policy!r}"
+        )
+
+
+def _env_duration(config: EnvConfig, period: float) -> float:
+    if config.duration is not None:
+        return positive("duration", config.duration, "[s]")
+    import gymnasium as gym
+
+    steps = gym.spec(config.env_id).max_episode_steps  # the unwrapped env's spec has none
+    return DEFAULT_ENV_DURATION if not steps else float(steps) * period
+
+
+def run_env(config: EnvConfig, progress: bool = True) -> EnvRun:
+    """Simulate ``config``: reset the env with ``config.seed``, then per control step
+    ``mj_forward``, policy → û, the filter (``SafeActionWrapper.filter_action``, when filtered)
+    → u, ``data.ctrl = u`` and ``frame_skip`` ``mj_step`` calls.
+
+    After every physics step, row k of the trajectory records t = (k+1)·dt, ``qpos``, ``qvel``,
+    ``mocap_pos``, ``mocap_quat`` (so moved obstacles replay), the actions of its control step
+    (``u_nominal``, ``u``, ``active``: held over the period), V (the ground truth:
+    ``SafetyMonitor`` over every robot-obstacle pair), h̃ (min over the barriers of V + τ_d V̇)
+    and ``fromto``: the witness segment [m] (robot geom → obstacle geom) of the barrier of least
+    V when that is a geom pair, else NaN. Shape (6,) per row.
+
+    Raises:
+        MjcbfError: An unknown env, body, site or geom (the message lists the valid names), or
+            a config the filter refuses; raised before anything is simulated.
+    """
+    _check_env_config(config)
+    env = make_env(config.env_id)
+    model, data = env.model, env.data
+    obstacles = [Geom(name) for name in config.obstacles]
+    robot = None if config.robot is None else Subtree(config.robot)
+    where: dict[str, Any] = {"point": config.point, "robot": robot}
+    monitor = SafetyMonitor(model, obstacles, **where)  # validates every name
+    tau_d, gamma = config.time_headway, config.alpha
+    # measures h̃ and the nearest barrier only
+    meter = CBFFilter(model, obstacles, time_headway=tau_d, alpha=gamma, shield="off", **where)
+    wrapper = (
+        SafeActionWrapper(
+            env,
+            obstacles,
+            time_headway=config.time_headway,
+            alpha=config.alpha,
+            discretization=config.discretization,
+            shield=config.shield,
+            **where,
+        )
+        if config.filtered
+        else None
+    )
+    robot_geoms = None if robot is None else resolve_robot(model, robot)
+    env.reset(seed=config.seed)
+    if wrapper is not None:
+        wrapper.cbf.reset()
+    dt = float(model.opt.timestep)
+    n_sub = int(getattr(env, "frame_skip", 1))
+    duration = _env_duration(config, dt * n_sub)
+    n_ctrl = max(1, round(duration / (dt * n_sub)))
+    n = n_ctrl * n_sub
+    policy = make_policy(config, env, robot_geoms, n_ctrl)
+    rec: dict[str, Array] = {
+        "t": (np.arange(n, dtype=np.float64) + 1.0) * dt,
+        "qpos": np.zeros((n, model.nq)),
+        "qvel": np.zeros((n, model.nv)),
+        "mocap_pos": np.zeros((n, model.nmocap, 3)),
+        "mocap_quat": np.zeros((n, model.nmocap, 4)),
+        "u_nominal": np.zeros((n, model.nu)),
+        "u": np.zeros((n, model.nu)),
+        "h": np.zeros(n),
+        "V": np.zeros(n),
+        "active": np.zeros(n, dtype=bool),
+        "fromto": np.full((n, 6), np.nan),
+    }
+    clearance = meter.clearance
+    pairs = [
+        (sl, c)
+        for c, sl in zip(clearance.constraints, clearance.slices, strict=True)
+        if isinstance(c, GeomPairs)
+    ]
+    h_all, V_all = np.zeros(clearance.size), np.zeros(clearance.size)
+    lo, hi = _action_box(env)
+    infeasible = shielded = 0
+    filter_times = []
+    label = f"{config.env_id} {'filtered' if config.filtered else 'unfiltered'}"
+    start = time.perf_counter()
+    for k in tqdm(range(n_ctrl), desc=label, unit="step", disable=not progress, mininterval=0.5):
+        mujoco.mj_forward(model, data)
+        u_nominal = np.asarray(policy(k, data), dtype=np.float64)
+        if wrapper is not None:
+            tic = time.perf_counter()
+            u = wrapper.filter_action(u_nominal)
+            filter_times.append(time.perf_counter() - tic)
+            result = wrapper.last_result
+            assert result is not None
+            active = bool(result.active)
+            infeasible += not result.feasible
+            shielded += result.shield is not None and result.shield.weight > 0.0
+        else:
+            u, active = np.clip(u_nominal, lo, hi), False
+        data.ctrl[:] = u
+        for row in range(k * n_sub, (k + 1) * n_sub):
+            mujoco.mj_step(model, data)
+            rec["V"][row] = monitor.distance(data)  # mj_kinematics: xpos of the new state
+            mujoco.mj_forward(model, data)
+            clearance.headways(data, meter.tau_d, h_all, V_all, True)
+            rec["h"][row] = float(np.min(h_all))
+            nearest = int(np.argmin(V_all))
+            for sl, c in pairs:
+                if sl.start <= nearest < sl.stop:
+                    rec["fromto"][row] = c.witness(data, nearest - sl.start)[1]
+            rec["qpos"][row], rec["qvel"][row] = data.qpos, data.qvel
+            rec["mocap_pos"][row], rec["mocap_quat"][row] = data.mocap_pos, data.mocap_quat
+            rec["u_nominal"][row], rec["u"][row], rec["active"][row] = u_nominal, u, active
+    wall = time.perf_counter() - start
+    correction = np.linalg.norm(rec["u"] - rec["u_nominal"], axis=1)
+    summary = {
+        "env": config.env_id,
+        "filter": config.filtered,
+        "robot": config.robot,
+        "point": config.point,
+        "obstacles": list(config.obstacles),
+        "policy": config.policy,
+        "seed": config.seed,
+        "steps": n,
+        "control_steps": n_ctrl,
+        "duration_s": n * dt,
+        "timestep_s": dt,
+        "control_period_s": n_sub * dt,
+        "time_headway_s": config.time_headway,
+        "alpha_per_s": config.alpha,
+        "discretization": config.discretization if config.filtered else None,
+        "shield": config.shield if config.filtered else None,
+        "min_V": float(rec["V"].min()),
+        "min_h": float(rec["h"].min()),
+        "violation_steps": int(np.count_nonzero(rec["V"] < 0.0)),
+        "filter_active_steps": int(np.count_nonzero(rec["active"])),
+        "infeasible_steps": int(infeasible),
+        "shielded_steps": int(shielded) if config.filtered else None,
+        "max_correction": float(correction.max()),
+        "final_qpos": rec["qpos"][-1].tolist(),
+        "final_V": float(rec["V"][-1]),
+        "wall_time_s": wall,
+        "filter_median_us": float(np.median(filter_times) * 1e6) if filter_times else None,
+    }
+    return EnvRun(config, rec, summary, dt, env)
+
+
+def save_run(run: Run | EnvRun, out: Path) -> None:
+    """Write ``summary.json`` and ``trajectory.npz`` (keys ``TRAJECTORY_KEYS``, or
+    ``ENV_TRAJECTORY_KEYS`` for an env run) into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(run.summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", **run.trajectory)  # type: ignore[arg-type]

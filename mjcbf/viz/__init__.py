@@ -20,6 +20,7 @@ from mjcbf.viz import gl as gl  # first: chooses MUJOCO_GL before mujoco is impo
 if TYPE_CHECKING:
     from mjcbf.viz.figures import (
         V_figure,
+        ctrl_figure,
         film_strip_figure,
         h_figure,
         q_figure,
@@ -27,14 +28,16 @@ if TYPE_CHECKING:
         write_figures,
     )
     from mjcbf.viz.gl import require_rendering
-    from mjcbf.viz.video import render_frames, write_comparison_video, write_video
+    from mjcbf.viz.video import recording, render_frames, write_comparison_video, write_video
 
 _LAZY = {
     "render_frames": "mjcbf.viz.video",
+    "recording": "mjcbf.viz.video",
     "write_video": "mjcbf.viz.video",
     "write_comparison_video": "mjcbf.viz.video",
     "write_figures": "mjcbf.viz.figures",
     "film_strip_figure": "mjcbf.viz.figures",
+    "ctrl_figure": "mjcbf.viz.figures",
     "q_figure": "mjcbf.viz.figures",
     "torque_figure": "mjcbf.viz.figures",
     "h_figure": "mjcbf.viz.figures",
@@ -44,10 +47,12 @@ _LAZY = {
 
 __all__ = [
     "V_figure",
+    "ctrl_figure",
     "film_strip_figure",
     "gl",
     "h_figure",
     "q_figure",
+    "recording",
     "render_frames",
     "require_rendering",
     "torque_figure",

@@ -12,10 +12,15 @@ Per figure (one run, or two runs overlaid, e.g. unfiltered and filtered):
 - ``torque``: joint torques τ(t) [N·m], applied and nominal, τ = gear·u (Figs. 6/10).
 - ``h``: the barrier h̃(t) [m] of Eq. 8 with its zero line (Figs. 7/11).
 - ``V``: the distance V(t) [m] of the tip to the obstacle's surface, zero = on the surface.
+
+For runs of any env (:func:`mjcbf.simulate.run_env`) the figures draw only what was recorded,
+nothing of the 2-link arm's formulas: ``h`` and ``V`` (min over every robot–obstacle pair) as
+above, and ``ctrl``: u (applied) and û (nominal) per actuator, one small panel each.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -33,12 +38,15 @@ from mjcbf.errors import InvalidParameterError
 from mjcbf.validate import positive
 
 if TYPE_CHECKING:
-    from mjcbf.simulate import Run
+    from mjcbf.simulate import AnyRun, Run
 
 Array = NDArray[np.float64]
 
 FIGURE_NAMES = ("film_strip", "q", "torque", "h", "V")
-"""Keys of :func:`write_figures`'s result; each is also the PNG's file stem."""
+"""Keys of :func:`write_figures`'s result for paper runs; each is also the PNG's file stem."""
+
+ENV_FIGURE_NAMES = ("ctrl", "h", "V")
+"""Keys of :func:`write_figures`'s result for env runs (:func:`mjcbf.simulate.run_env`)."""
 
 MIN_PIXELS, MAX_PIXELS = 200, 8000  # [px] accepted figure width and height
 SNAPSHOTS_ONE_RUN = (2, 4)  # film strip grid (rows, columns) for one run, as in Figs. 4/8
@@ -49,14 +57,32 @@ _REFERENCE_RGBA = (0.1, 0.7, 0.2, 0.7)
 _ARM_COLOUR = "#3f5a99"
 _TRAIL_COLOUR = "tab:orange"
 _MARGIN = 0.25  # [m] around the arm's and obstacle's extent in the film strip
+_CTRL_COLUMNS = 4  # at most this many actuator panels per row in the ctrl figure
 
 
 # --- helpers --------------------------------------------------------------------------------
-def _check_runs(runs: Sequence[Run]) -> list[Run]:
+def _check_runs(runs: Sequence[AnyRun]) -> list[AnyRun]:
     runs = list(runs)
     if len(runs) not in (1, 2):
         raise InvalidParameterError(f"runs must hold 1 run or 2 runs to compare, got {len(runs)}")
     return runs
+
+
+def _is_env_run(run: AnyRun) -> bool:
+    from mjcbf.simulate import EnvRun
+
+    return isinstance(run, EnvRun)
+
+
+def _paper_runs(runs: Sequence[AnyRun], figure: str) -> list[Run]:
+    """The runs of a figure of the 2-link arm's formulas: paper runs only."""
+    runs = _check_runs(runs)
+    if any(_is_env_run(run) for run in runs):
+        raise InvalidParameterError(
+            f"the {figure} figure draws the paper's 2-link arm; env runs have the figures "
+            f"{', '.join(ENV_FIGURE_NAMES)}"
+        )
+    return runs  # type: ignore[return-value]
 
 
 def _check_pixels(name: str, value: int) -> int:
@@ -73,32 +99,32 @@ def _check_dpi(dpi: float) -> float:
     return positive("dpi", dpi)
 
 
-def run_label(run: Run) -> str:
+def run_label(run: AnyRun) -> str:
     """The run's label, "filtered" or "unfiltered": its legend entry and film strip row title."""
     return "filtered" if run.config.filtered else "unfiltered"
 
 
-def _labels(runs: Sequence[Run]) -> list[str]:
+def _labels(runs: Sequence[AnyRun]) -> list[str]:
     labels = [run_label(run) for run in runs]
     if len(set(labels)) < len(labels):  # two runs of the same kind: tell them apart
         labels = [
-            f"{label} ({run.scenario.name}, τ_d={run.config.time_headway:g} s, "
-            f"γ={run.config.alpha:g}/s)"
+            f"{label} ({run.name}, τ_d={run.config.time_headway:g} s, γ={run.config.alpha:g}/s)"
             for label, run in zip(labels, runs, strict=True)
         ]
     return labels
 
 
-def _colours(runs: Sequence[Run]) -> list[str]:
+def _colours(runs: Sequence[AnyRun]) -> list[str]:
     if len(runs) == 2 and runs[0].config.filtered == runs[1].config.filtered:
         return ["tab:orange", "tab:blue"]
     return [_RUN_COLOURS[bool(run.config.filtered)] for run in runs]
 
 
-def _title(quantity: str, runs: Sequence[Run]) -> str:
-    scenarios = sorted({run.scenario.name for run in runs})
+def _title(quantity: str, runs: Sequence[AnyRun]) -> str:
+    names = ", ".join(sorted({run.name for run in runs}))
     which = " vs ".join(_labels(runs)) if len(runs) == 2 else run_label(runs[0])
-    return f"{quantity}: {', '.join(scenarios)} scenario, {which}"
+    kind = "" if all(_is_env_run(run) for run in runs) else " scenario"
+    return f"{quantity}: {names}{kind}, {which}"
 
 
 def _figure(width_px: int, height_px: int, dpi: float) -> Figure:
@@ -115,13 +141,13 @@ def _zero_line(ax: Axes, text: str) -> None:
     ax.axhspan(-1e9, 0.0, color=_OBSTACLE_RGBA[:3], alpha=0.08, label="_unsafe")
 
 
-def _time_axis(ax: Axes, runs: Sequence[Run]) -> None:
+def _time_axis(ax: Axes, runs: Sequence[AnyRun]) -> None:
     ax.set_xlim(0.0, max(float(run.trajectory["t"][-1]) for run in runs))
     ax.grid(True, alpha=0.3)
 
 
 def _zero_crossing_figure(
-    runs: Sequence[Run],
+    runs: Sequence[AnyRun],
     key: str,
     ylabel: str,
     title: str,
@@ -146,7 +172,7 @@ def _zero_crossing_figure(
 
 # --- figures --------------------------------------------------------------------------------
 def h_figure(
-    runs: Sequence[Run], width_px: int = 1200, height_px: int = 600, dpi: float = 100
+    runs: Sequence[AnyRun], width_px: int = 1200, height_px: int = 600, dpi: float = 100
 ) -> Figure:
     """h̃(t) = V + τ_d V̇ (Eq. 8) [m] with its zero line (Figs. 7/11).
 
@@ -170,9 +196,10 @@ def h_figure(
 
 
 def V_figure(
-    runs: Sequence[Run], width_px: int = 1200, height_px: int = 600, dpi: float = 100
+    runs: Sequence[AnyRun], width_px: int = 1200, height_px: int = 600, dpi: float = 100
 ) -> Figure:
-    """V(t) = ‖p − y_o‖ − δ_o [m], the tip's distance to the obstacle's surface (Eq. 9's V).
+    """V(t) = ‖p − y_o‖ − δ_o [m], the tip's distance to the obstacle's surface (Eq. 9's V); for
+    an env run, the ground truth min over every robot–obstacle pair.
 
     Args:
         runs: One run, or two to compare.
@@ -191,7 +218,7 @@ def V_figure(
 
 
 def q_figure(
-    runs: Sequence[Run], width_px: int = 1200, height_px: int = 600, dpi: float = 100
+    runs: Sequence[AnyRun], width_px: int = 1200, height_px: int = 600, dpi: float = 100
 ) -> Figure:
     """Joint angles q₁(t), q₂(t) [rad] and the reference r (Figs. 5/9).
 
@@ -201,7 +228,7 @@ def q_figure(
         height_px: Figure height [px].
         dpi: Dots per inch of the PNG.
     """
-    runs = _check_runs(runs)
+    runs = _paper_runs(runs, "q")
     figure = _figure(width_px, height_px, dpi)
     axes = figure.subplots(2, 1, sharex=True)
     for joint, ax in enumerate(axes):
@@ -225,7 +252,7 @@ def q_figure(
 
 
 def torque_figure(
-    runs: Sequence[Run], width_px: int = 1200, height_px: int = 600, dpi: float = 100
+    runs: Sequence[AnyRun], width_px: int = 1200, height_px: int = 600, dpi: float = 100
 ) -> Figure:
     """Joint torques τ(t) = gear·u [N·m]: applied (solid) and nominal PD (dashed) (Figs. 6/10).
 
@@ -237,7 +264,7 @@ def torque_figure(
         height_px: Figure height [px].
         dpi: Dots per inch of the PNG.
     """
-    runs = _check_runs(runs)
+    runs = _paper_runs(runs, "torque")
     figure = _figure(width_px, height_px, dpi)
     axes = figure.subplots(2, 1, sharex=True)
     for joint, ax in enumerate(axes):
@@ -330,7 +357,7 @@ def _draw_snapshot(ax: Axes, run: Run, row: int) -> None:
 
 
 def film_strip_figure(
-    runs: Sequence[Run], width_px: int = 1200, height_px: int = 600, dpi: float = 100
+    runs: Sequence[AnyRun], width_px: int = 1200, height_px: int = 600, dpi: float = 100
 ) -> Figure:
     """Snapshots of the arm over the run (Figs. 4/8): obstacle red, reference green, tip trail.
 
@@ -343,7 +370,7 @@ def film_strip_figure(
         height_px: Figure height [px].
         dpi: Dots per inch of the PNG.
     """
-    runs = _check_runs(runs)
+    runs = _paper_runs(runs, "film_strip")
     figure = _figure(width_px, height_px, dpi)
     if len(runs) == 1:
         n_rows, n_cols = SNAPSHOTS_ONE_RUN
@@ -387,6 +414,63 @@ def film_strip_figure(
     return figure
 
 
+def ctrl_figure(
+    runs: Sequence[AnyRun], width_px: int = 1200, height_px: int = 600, dpi: float = 100
+) -> Figure:
+    """u(t) applied (solid) and û(t) nominal (dashed) per actuator, one small panel each, in the
+    model's ctrl units (an env run's action). Without the filter u = û: one line.
+
+    Args:
+        runs: One run, or two to compare (of the same model).
+        width_px: Figure width [px].
+        height_px: Figure height [px].
+        dpi: Dots per inch of the PNG.
+    """
+    runs = _check_runs(runs)
+    figure = _figure(width_px, height_px, dpi)
+    model = runs[0].env.model
+    nu = int(runs[0].trajectory["u"].shape[1])
+    if any(run.trajectory["u"].shape[1] != nu for run in runs):
+        raise InvalidParameterError("runs to compare must have the same actuators")
+    n_cols = max(1, min(nu, _CTRL_COLUMNS))
+    n_rows = max(1, math.ceil(nu / n_cols))
+    axes = figure.subplots(n_rows, n_cols, squeeze=False, sharex=True)
+    for a, ax in enumerate(axes.flat):
+        if a >= nu:
+            ax.set_visible(False)
+            continue
+        for run, label, colour in zip(runs, _labels(runs), _colours(runs), strict=True):
+            t = run.trajectory["t"]
+            applied = run.trajectory["u"][:, a]
+            if run.config.filtered:
+                nominal = run.trajectory["u_nominal"][:, a]
+                ax.plot(
+                    t,
+                    nominal,
+                    color=colour,
+                    linestyle="--",
+                    linewidth=1.0,
+                    alpha=0.8,
+                    label=f"{label}: nominal û",
+                )
+                ax.plot(t, applied, color=colour, linewidth=1.5, label=f"{label}: applied u")
+            else:  # nothing filters the nominal action: applied = nominal
+                ax.plot(t, applied, color=colour, linewidth=1.5, label=f"{label}: u = û")
+        _time_axis(ax, runs)
+        name = model.actuator(a).name if a < model.nu else ""
+        ax.set_title(name or f"actuator {a}", fontsize="small")
+        ax.tick_params(labelsize="small")
+        if a % n_cols == 0:
+            ax.set_ylabel("ctrl u")
+        if a + n_cols >= nu:  # nothing below it: its own time axis
+            ax.set_xlabel("time t [s]")
+            ax.xaxis.set_tick_params(labelbottom=True)
+    handles, names = axes.flat[0].get_legend_handles_labels()
+    figure.legend(handles, names, loc="outside lower center", ncols=4, fontsize="small")
+    figure.suptitle(_title("Actions u(t), applied and nominal", runs))
+    return figure
+
+
 FIGURES: dict[str, Callable[..., Figure]] = {
     "film_strip": film_strip_figure,
     "q": q_figure,
@@ -394,39 +478,53 @@ FIGURES: dict[str, Callable[..., Figure]] = {
     "h": h_figure,
     "V": V_figure,
 }
-"""Builder of each figure of :func:`write_figures`, by name."""
+"""Builder of each figure of :func:`write_figures` for paper runs, by name."""
+
+ENV_FIGURES: dict[str, Callable[..., Figure]] = {
+    "ctrl": ctrl_figure,
+    "h": h_figure,
+    "V": V_figure,
+}
+"""Builder of each figure of :func:`write_figures` for env runs, by name."""
 
 
 def write_figures(
-    runs: Sequence[Run],
+    runs: Sequence[AnyRun],
     out_dir: str | Path,
     width_px: int = 1200,
     height_px: int = 600,
     dpi: float = 100,
 ) -> dict[str, Path]:
-    """Write ``film_strip.png``, ``q.png``, ``torque.png``, ``h.png`` and ``V.png``.
+    """Write ``film_strip.png``, ``q.png``, ``torque.png``, ``h.png`` and ``V.png`` (paper runs),
+    or ``ctrl.png``, ``h.png`` and ``V.png`` (env runs).
 
     Args:
-        runs: One run, or two runs (e.g. unfiltered and filtered) drawn on the same axes.
+        runs: One run, or two runs (e.g. unfiltered and filtered) drawn on the same axes; both
+            paper runs or both env runs.
         out_dir: Folder for the PNGs (made if missing).
         width_px: Width of every PNG [px].
         height_px: Height of every PNG [px].
         dpi: Dots per inch recorded in the PNGs (text scales with it).
 
     Returns:
-        Path of each figure by name (:data:`FIGURE_NAMES`).
+        Path of each figure by name (:data:`FIGURE_NAMES` or :data:`ENV_FIGURE_NAMES`).
 
     Raises:
-        InvalidParameterError: Not 1 or 2 runs, a size outside [MIN_PIXELS, MAX_PIXELS] or dpi <= 0.
+        InvalidParameterError: Not 1 or 2 runs, a paper run with an env run, a size outside
+            [MIN_PIXELS, MAX_PIXELS] or dpi <= 0.
     """
     runs = _check_runs(runs)
+    kinds = {_is_env_run(run) for run in runs}
+    if len(kinds) > 1:
+        raise InvalidParameterError("runs to compare must both be paper runs or both env runs")
+    builders = ENV_FIGURES if kinds == {True} else FIGURES
     _check_pixels("width_px", width_px)
     _check_pixels("height_px", height_px)
     _check_dpi(dpi)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
-    for name, build in FIGURES.items():
+    for name, build in builders.items():
         figure = build(runs, width_px=width_px, height_px=height_px, dpi=dpi)
         path = out / f"{name}.png"
         figure.savefig(path, dpi=dpi)

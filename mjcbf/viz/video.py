@@ -2,9 +2,13 @@
 
 Frames are sampled from the physics steps at the video's frame rate: frame i shows the recorded
 state closest to t = i / fps [s], so a run of duration T [s] gives ``round(T * fps)`` frames and
-plays in real time. Each frame replays the recorded q, q̇ through ``mj_forward`` on a copy of the
-run's model (its own ``MjData``; the run's env is left untouched), draws the end-effector trail
-(orange) and an overlay with t, h̃, V and whether the CBF filter acted since the previous frame.
+plays in real time. Each frame replays the recorded qpos, qvel and mocap poses through
+``mj_forward`` on a copy of the run's model (its own ``MjData``; the run's env is left untouched)
+and draws an overlay with t, h̃, V and whether the CBF filter acted since the previous frame. A
+paper run (:func:`mjcbf.simulate.run_scenario`) adds the end-effector trail (orange); an env run
+(:func:`mjcbf.simulate.run_env`, any robot) adds the nearest robot–obstacle pair's witness
+segment (yellow, red while V < 0), seen through the env's camera if the model has it, else
+MuJoCo's free camera. Both go through one :class:`Recording` and one replay.
 
 Speed (Mesa llvmpipe, no GPU): the default mode turns shadows and multisample anti-aliasing off,
 draws the floor as one untextured quad with grid lines and tessellates spheres and capsules
@@ -23,6 +27,7 @@ import math
 import shutil
 import unicodedata
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -40,7 +45,7 @@ from mjcbf.validate import positive
 from mjcbf.viz import gl  # imported first by mjcbf/viz/__init__.py: MUJOCO_GL is already set
 
 if TYPE_CHECKING:
-    from mjcbf.simulate import Run
+    from mjcbf.simulate import AnyRun, Run
 
 Array = NDArray[np.float64]
 Frame = NDArray[np.uint8]
@@ -61,6 +66,12 @@ _GRID_RGBA = np.array([0.62, 0.62, 0.62, 1.0], dtype=np.float32)
 _GRID_SPACING = 0.5  # [m] the checker's square size in the asset
 _GRID_LINE_WIDTH = 1.5  # [px]
 _LINE = int(mujoco.mjtGeom.mjGEOM_LINE)
+_CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+_SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
+_WITNESS_RGBA = np.array([1.0, 0.85, 0.1, 1.0], dtype=np.float32)  # the nearest pair's segment
+_WITNESS_UNSAFE_RGBA = np.array([1.0, 0.05, 0.05, 1.0], dtype=np.float32)  # ... when V < 0
+_WITNESS_RADIUS = 0.004  # capsule radius of the witness segment, times the model's extent
+_WITNESS_BALL = 2.0  # radius of the balls at its ends, in capsule radii
 _ZERO3 = np.zeros(3)
 _EYE9 = np.eye(3).ravel()
 _TRAIL_SAMPLES_PER_FRAME = 2  # trail vertices per video frame (from the 1 ms trajectory)
@@ -110,13 +121,13 @@ def check_fps(fps: float) -> float:
 
 
 # --- sampling and projection ------------------------------------------------------------------
-def frame_count(run: Run, fps: float) -> int:
+def frame_count(run: AnyRun, fps: float) -> int:
     """Number of frames for real-time playback: ``round(duration * fps)``, at least 1."""
     duration = len(run.trajectory["t"]) * run.timestep
     return max(1, round(duration * check_fps(fps)))
 
 
-def frame_rows(run: Run, fps: float, n_frames: int | None = None) -> NDArray[np.intp]:
+def frame_rows(run: AnyRun, fps: float, n_frames: int | None = None) -> NDArray[np.intp]:
     """Trajectory row shown by each frame: the one recorded closest to t = i / fps.
 
     Row k holds the state at t = (k + 1) dt, so frame i shows row ``round(i / (fps dt)) - 1``,
@@ -212,8 +223,8 @@ def _font(size: int) -> Any:
         return ImageFont.load_default()
 
 
-def _run_label(run: Run) -> str:
-    return f"{run.scenario.name} · {'filtered (CBF)' if run.config.filtered else 'unfiltered'}"
+def _label(name: str, filtered: bool) -> str:
+    return f"{name} · {'filtered (CBF)' if filtered else 'unfiltered'}"
 
 
 def _plain_floor(model: mujoco.MjModel) -> None:
@@ -309,38 +320,149 @@ class _Text:
         target[:] = target * (1.0 - a) + np.asarray(rgb, dtype=np.float32) * a
 
 
+# --- what a replay draws ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Recording:
+    """What a replay draws for one run, one row per recorded physics step, from either kind of
+    run (:func:`recording`): the pose from the recorded ``qpos`` and mocap poses, the overlay from
+    t, h̃, V and ``active``, and optionally a trail and the nearest pair's witness segment.
+
+    Attributes:
+        model: The run's model (copied by the replay, never changed).
+        qpos, qvel: Shapes (n, nq), (n, nv).
+        mocap_pos, mocap_quat: Mocap body poses per row. Shapes (n, nmocap, 3), (n, nmocap, 4).
+        t, h, V, active: Per row [s], [m], [m], bool. Shapes (n,).
+        timestep: Physics step [s] between rows.
+        label: The panel's title.
+        filtered: Whether a CBF filter ran (else the overlay says "off").
+        trail: World points [m] traced in orange (the paper's tip), or None. Shape (n, 3).
+        fromto: Witness segment [m] drawn per row (NaN: none), or None. Shape (n, 6).
+        camera: The model's camera to look through; None: MuJoCo's free camera on the model.
+        free_camera: Attribute overrides of the free camera (distance, azimuth, elevation,
+            lookat), e.g. a Gymnasium env's ``default_camera_config``.
+    """
+
+    model: mujoco.MjModel
+    qpos: Array
+    qvel: Array
+    mocap_pos: Array
+    mocap_quat: Array
+    t: Array
+    h: Array
+    V: Array
+    active: NDArray[np.bool_]
+    timestep: float
+    label: str
+    filtered: bool
+    trail: Array | None = None
+    fromto: Array | None = None
+    camera: str | None = CAMERA
+    free_camera: dict[str, Any] | None = None
+
+
+def _has(model: mujoco.MjModel, obj: mujoco.mjtObj, name: str) -> bool:
+    return mujoco.mj_name2id(model, obj, name) >= 0
+
+
+def recording(run: AnyRun) -> Recording:
+    """The replay of ``run``: a paper run (``q``, ``qd``; the mocap bodies where the env left them,
+    the reference ghost dropped below the arm; the tip's trail) or an env run (its recorded
+    ``qpos``, ``qvel``, mocap poses and witness segments; the env's camera if the model has it,
+    else the free camera)."""
+    from mjcbf.simulate import EnvRun
+
+    traj = run.trajectory
+    n = len(traj["t"])
+    model, data = run.env.model, run.env.data
+    common = {
+        "model": model,
+        "t": traj["t"],
+        "h": traj["h"],
+        "V": traj["V"],
+        "active": traj["active"],
+        "timestep": float(run.timestep),
+        "filtered": bool(run.config.filtered),
+    }
+    if isinstance(run, EnvRun):
+        name = getattr(run.env, "camera_name", None)
+        camera = next(
+            (c for c in (name, CAMERA) if c and _has(model, mujoco.mjtObj.mjOBJ_CAMERA, c)), None
+        )
+        renderer = getattr(run.env, "mujoco_renderer", None)
+        config = getattr(renderer, "default_cam_config", None)
+        return Recording(
+            qpos=traj["qpos"],
+            qvel=traj["qvel"],
+            mocap_pos=traj["mocap_pos"],
+            mocap_quat=traj["mocap_quat"],
+            label=_label(run.name, run.config.filtered),
+            fromto=traj["fromto"],
+            camera=camera,
+            free_camera=dict(config) if isinstance(config, dict) else None,
+            **common,
+        )
+    mocap_pos = np.array(data.mocap_pos)  # obstacle and reference ghost
+    for name in _GHOSTS:  # below the arm's links, which lie in the same plane z = 0
+        if _has(model, mujoco.mjtObj.mjOBJ_BODY, name):
+            mocap = model.body(name).mocapid[0]
+            if mocap >= 0:
+                mocap_pos[mocap, 2] -= _GHOST_DROP
+    return Recording(
+        qpos=traj["q"],
+        qvel=traj["qd"],
+        mocap_pos=np.broadcast_to(mocap_pos, (n, *mocap_pos.shape)),
+        mocap_quat=np.broadcast_to(data.mocap_quat, (n, *data.mocap_quat.shape)),
+        label=_label(run.name, run.config.filtered),
+        trail=tip_positions(run),
+        **common,
+    )
+
+
 # --- the renderer of one run -------------------------------------------------------------------
 class _Replay:
-    """One mujoco.Renderer and MjData for one run, reused for all its frames."""
+    """One mujoco.Renderer and MjData for one recording, reused for all its frames."""
 
-    def __init__(self, run: Run, width: int, height: int, quality: bool) -> None:
+    def __init__(self, rec: Recording, width: int, height: int, quality: bool) -> None:
         gl.require_rendering()
-        self.run = run
+        self.rec = rec
         self.width, self.height = width, height
-        model = copy.deepcopy(run.env.model)  # own visual settings; the run's env is untouched
+        model = copy.deepcopy(rec.model)  # own visual settings; the run's env is untouched
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, height)
         model.vis.quality.offsamples = _QUALITY_SAMPLES if quality else 0
-        self.grid = _grid_lines(model)
+        has_floor = _has(model, mujoco.mjtObj.mjOBJ_GEOM, _FLOOR)
+        self.grid = _grid_lines(model) if has_floor else []
         if not quality:  # plain floor, coarser spheres and capsules: ~2x faster in llvmpipe
-            _plain_floor(model)
+            if has_floor:
+                _plain_floor(model)
             model.vis.quality.numslices = min(model.vis.quality.numslices, _FAST_SLICES)
             model.vis.quality.numstacks = min(model.vis.quality.numstacks, _FAST_STACKS)
         self.model = model
         self.data = mujoco.MjData(model)
-        self.data.mocap_pos[:] = run.env.data.mocap_pos  # obstacle and reference ghost
-        self.data.mocap_quat[:] = run.env.data.mocap_quat
-        for name in _GHOSTS:  # below the arm's links, which lie in the same plane z = 0
-            body = model.body(name)
-            if body.mocapid[0] >= 0:
-                self.data.mocap_pos[body.mocapid[0], 2] -= _GHOST_DROP
-        self.camera = model.camera(CAMERA).id
+        self.data.mocap_pos[:] = rec.mocap_pos[0]
+        self.data.mocap_quat[:] = rec.mocap_quat[0]
+        self.camera: int | mujoco.MjvCamera
+        if rec.camera is not None:
+            self.camera = model.camera(rec.camera).id
+        else:
+            self.camera = mujoco.MjvCamera()
+            mujoco.mjv_defaultFreeCamera(model, self.camera)
+            for key, value in (rec.free_camera or {}).items():
+                if key in ("distance", "azimuth", "elevation"):
+                    setattr(self.camera, key, value)
+                elif key == "lookat":
+                    self.camera.lookat[:] = value
         self.renderer = mujoco.Renderer(model, height=height, width=width)
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(quality)
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = bool(quality)
         self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False  # the model has none
         mujoco.mj_forward(model, self.data)
-        self.trail = project_points(model, self.data, tip_positions(run), width, height)
+        self.trail = (
+            None
+            if rec.trail is None or rec.camera is None
+            else project_points(model, self.data, rec.trail, width, height, rec.camera)
+        )
+        self.witness_radius = _WITNESS_RADIUS * float(model.stat.extent)
         self.text_size, self.title_size = max(11, height // 28), max(12, height // 24)
         self.font, self.title_font = _font(self.text_size), _font(self.title_size)
         self.text = _Text(self.font, self.text_size)
@@ -349,7 +471,7 @@ class _Replay:
         self.line = self.text_size + self.pad // 2
         probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
         widest = max(
-            probe.textlength(_run_label(run), font=self.title_font),
+            probe.textlength(rec.label, font=self.title_font),
             probe.textlength("CBF filter: acting", font=self.font),
             probe.textlength("h\u0303 = +0.0000 m", font=self.font),
         )
@@ -359,7 +481,7 @@ class _Replay:
         )
         self._buffer = np.empty((height, width, 3), dtype=np.uint8)
         self._scene_image = np.empty((height, width, 3), dtype=np.uint8)  # last MuJoCo render
-        self._rendered_q: Array | None = None  # the pose it shows [rad]
+        self._rendered_row: int | None = None  # the row whose pose it shows
         self._trail_mask = Image.new("L", (width, height), 0)
         self._trail_draw = ImageDraw.Draw(self._trail_mask)
         self._trail_row = -1  # last trajectory row drawn into the trail mask
@@ -368,26 +490,41 @@ class _Replay:
     def close(self) -> None:
         self.renderer.close()
 
+    def _same_pose(self, row: int) -> bool:
+        """Row ``row`` shows what the last rendered row shows (q within ``_SAME_POSE``, the same
+        mocap poses): its image is reused."""
+        last, rec = self._rendered_row, self.rec
+        if last is None:
+            return False
+        if np.max(np.abs(rec.qpos[row] - rec.qpos[last]), initial=0.0) > _SAME_POSE:
+            return False
+        return np.array_equal(rec.mocap_pos[row], rec.mocap_pos[last]) and np.array_equal(
+            rec.mocap_quat[row], rec.mocap_quat[last]
+        )
+
     def frame(self, row: int, previous_row: int, fps: float) -> Frame:
-        """Render trajectory row ``row``; the overlay reports the steps after ``previous_row``."""
-        traj = self.run.trajectory
-        q = traj["q"][row]
-        if self._rendered_q is None or np.max(np.abs(q - self._rendered_q)) > _SAME_POSE:
-            self.data.qpos[:] = q
-            self.data.qvel[:] = traj["qd"][row]
+        """Render row ``row``; the overlay reports the steps after ``previous_row``."""
+        rec = self.rec
+        if not self._same_pose(row):
+            self.data.qpos[:] = rec.qpos[row]
+            self.data.qvel[:] = rec.qvel[row]
+            self.data.mocap_pos[:] = rec.mocap_pos[row]
+            self.data.mocap_quat[:] = rec.mocap_quat[row]
             mujoco.mj_forward(self.model, self.data)
             self.renderer.update_scene(self.data, camera=self.camera)
             self._add_grid()
+            self._add_witness(row)
             self.renderer.render(out=self._scene_image)
-            self._rendered_q = q.copy()
+            self._rendered_row = row
         image = self._buffer
         np.copyto(image, self._scene_image)
-        self._draw_trail(row, fps)
-        image.reshape(-1, 3)[self._trail_pixels] = _TRAIL_RGB
+        if self.trail is not None:
+            self._draw_trail(row, fps)
+            image.reshape(-1, 3)[self._trail_pixels] = _TRAIL_RGB
         box_w, box_h = self.box
         box = image[:box_h, :box_w]
         box[:] = box * _PANEL_SHADE
-        acted = bool(np.any(traj["active"][previous_row + 1 : row + 1]))
+        acted = bool(np.any(rec.active[previous_row + 1 : row + 1]))
         self._draw_text(box, row, acted)
         return image.copy()
 
@@ -402,15 +539,38 @@ class _Replay:
             mujoco.mjv_connector(geom, _LINE, _GRID_LINE_WIDTH, start, end)
             scene.ngeom += 1
 
+    def _add_witness(self, row: int) -> None:
+        """The nearest pair's witness segment as a capsule with a ball at each end (red when
+        V < 0, where it spans the overlap), appended to the scene's geoms."""
+        if self.rec.fromto is None:
+            return
+        fromto = self.rec.fromto[row]
+        scene = self.renderer.scene
+        if not np.all(np.isfinite(fromto)) or scene.ngeom + 3 > scene.maxgeom:
+            return
+        rgba = _WITNESS_UNSAFE_RGBA if self.rec.V[row] < 0.0 else _WITNESS_RGBA
+        radius = self.witness_radius
+        start, end = fromto[:3], fromto[3:]
+        geom = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(geom, _CAPSULE, _ZERO3, _ZERO3, _EYE9, rgba)
+        mujoco.mjv_connector(geom, _CAPSULE, radius, start, end)
+        scene.ngeom += 1
+        size = np.full(3, _WITNESS_BALL * radius)
+        for point in (start, end):
+            geom = scene.geoms[scene.ngeom]
+            mujoco.mjv_initGeom(geom, _SPHERE, size, point, _EYE9, rgba)
+            scene.ngeom += 1
+
     def _draw_trail(self, row: int, fps: float) -> None:
         """Extend the trail to ``row`` (frames come in order; going back redraws it)."""
+        assert self.trail is not None
         if row < self._trail_row:
             self._trail_mask.paste(0, (0, 0, self.width, self.height))
             self._trail_pixels = np.zeros(0, dtype=np.intp)
             self._trail_row = -1
         if row == self._trail_row:
             return
-        step = max(1, round(1.0 / (fps * self.run.timestep * _TRAIL_SAMPLES_PER_FRAME)))
+        step = max(1, round(1.0 / (fps * self.rec.timestep * _TRAIL_SAMPLES_PER_FRAME)))
         start = max(self._trail_row, 0)
         points = self.trail[np.r_[np.arange(start, row, step), row]]
         points = points[np.all(np.isfinite(points), axis=1)]
@@ -428,19 +588,19 @@ class _Replay:
         self._trail_pixels = np.union1d(self._trail_pixels, new)
 
     def _draw_text(self, box: Frame, row: int, acted: bool) -> None:
-        traj = self.run.trajectory
+        rec = self.rec
         pad, line, text = self.pad, self.line, self.text
-        h, V = float(traj["h"][row]), float(traj["V"][row])
+        h, V = float(rec.h[row]), float(rec.V[row])
         x, y = pad * 2, pad
-        self.title.draw(box, x, y, _run_label(self.run), _TEXT_RGB)
+        self.title.draw(box, x, y, rec.label, _TEXT_RGB)
         y += self.title_size + pad
-        text.draw(box, x, y, f"t = {traj['t'][row]:6.2f} s", _TEXT_RGB)
+        text.draw(box, x, y, f"t = {rec.t[row]:6.2f} s", _TEXT_RGB)
         y += line
         text.draw(box, x, y, f"h\u0303 = {h:+.4f} m", _NEGATIVE_RGB if h < 0.0 else _TEXT_RGB)
         y += line
         text.draw(box, x, y, f"V = {V:+.4f} m", _NEGATIVE_RGB if V < 0.0 else _TEXT_RGB)
         y += line
-        if not self.run.config.filtered:
+        if not rec.filtered:
             text.draw(box, x, y, "CBF filter: off", _IDLE_RGB)
         elif acted:
             text.draw(box, x, y, "CBF filter: acting", _ACTING_RGB)
@@ -449,18 +609,19 @@ class _Replay:
 
 
 def _iter_frames(
-    runs: Sequence[Run], fps: float, width: int, height: int, quality: bool, progress: bool
+    runs: Sequence[AnyRun], fps: float, width: int, height: int, quality: bool, progress: bool
 ) -> Iterator[Frame]:
     """Frames of one run, or of several side by side (same frame times, each its own panel)."""
     fps = check_fps(fps)
     width, height = check_frame_size(width, height)
     n = max(frame_count(run, fps) for run in runs)
     rows = [frame_rows(run, fps, n) for run in runs]
+    recordings = [recording(run) for run in runs]
     replays: list[_Replay] = []
     try:
-        for run in runs:
-            replays.append(_Replay(run, width, height, quality))
-        label = " | ".join(_run_label(run) for run in runs)
+        for rec in recordings:
+            replays.append(_Replay(rec, width, height, quality))
+        label = " | ".join(rec.label for rec in recordings)
         for i in tqdm(range(n), desc=f"render {label}", unit="frame", disable=not progress):
             panels = [
                 replay.frame(int(r[i]), int(r[i - 1]) if i else -1, fps)
@@ -480,7 +641,7 @@ def _iter_frames(
 
 
 def render_frames(
-    run: Run,
+    run: AnyRun,
     fps: float = 30,
     width: int = 640,
     height: int = 480,
@@ -490,7 +651,7 @@ def render_frames(
     """All frames of ``run``'s video (real-time: ``round(duration * fps)`` frames).
 
     Args:
-        run: A run from :func:`mjcbf.simulate.run_scenario`.
+        run: A run from :func:`mjcbf.simulate.run_scenario` or :func:`mjcbf.simulate.run_env`.
         fps: Frame rate [1/s].
         width: Frame width [px], even.
         height: Frame height [px], even.
@@ -520,7 +681,7 @@ def _write(frames: Iterator[Frame], path: Path, shape: tuple[int, int], fps: flo
 
 
 def write_video(
-    run: Run,
+    run: AnyRun,
     path: str | Path,
     fps: float = 30,
     width: int = 640,
@@ -531,7 +692,7 @@ def write_video(
     """Write ``run`` as an H.264 MP4 that plays in real time.
 
     Args:
-        run: A run from :func:`mjcbf.simulate.run_scenario`.
+        run: A run from :func:`mjcbf.simulate.run_scenario` or :func:`mjcbf.simulate.run_env`.
         path: Output file (parent folders are made).
         fps: Frame rate [1/s].
         width: Frame width [px], even.
@@ -553,8 +714,8 @@ def write_video(
 
 
 def write_comparison_video(
-    run_unfiltered: Run,
-    run_filtered: Run,
+    run_unfiltered: AnyRun,
+    run_filtered: AnyRun,
     path: str | Path,
     fps: float = 30,
     width: int = 640,
