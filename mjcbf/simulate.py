@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +28,19 @@ from mjcbf.safety.wrapper import SafeActionWrapper
 from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
+# summary.json keys every run writes (design.md's contract; paper runs add scenario and final_q,
+# env runs env, robot and obstacles)
+SUMMARY_KEYS = (
+    "filter",
+    "steps",
+    "duration_s",
+    "min_V",
+    "min_h",
+    "violation_steps",
+    "filter_active_steps",
+    "max_correction",
+    "final_V",
+)
 TRAJECTORY_KEYS = ("t", "q", "qd", "u_nominal", "u", "h", "V", "active")
 
 
@@ -73,6 +86,21 @@ class Run:
         return self.scenario.name
 
 
+def _safe(
+    env: Any, obstacles: Sequence[Any], config: RunConfig | EnvConfig, **where: Any
+) -> SafeActionWrapper:
+    """``env`` behind the filter that ``config`` describes (τ_d, α, condition, shield)."""
+    return SafeActionWrapper(
+        env,
+        obstacles,
+        time_headway=config.time_headway,
+        alpha=config.alpha,
+        discretization=config.discretization,
+        shield=config.shield,
+        **where,
+    )
+
+
 def run_scenario(config: RunConfig, progress: bool = True) -> Run:
     """Simulate ``config`` with one PD/filter call per physics step (RK4, 1 ms).
 
@@ -94,18 +122,7 @@ def run_scenario(config: RunConfig, progress: bool = True) -> Run:
         render_mode="rgb_array",
     )
     obstacles = (Sphere(center=scenario.obstacle_center, radius=scenario.obstacle_radius),)
-    env: Any = (
-        SafeActionWrapper(
-            base,
-            obstacles,
-            time_headway=config.time_headway,
-            alpha=config.alpha,
-            discretization=config.discretization,
-            shield=config.shield,
-        )
-        if config.filtered
-        else base
-    )
+    env: Any = _safe(base, obstacles, config) if config.filtered else base
     # measures h̃ and V only
     meter = CBFFilter(base.model, obstacles, time_headway=config.time_headway, alpha=config.alpha)
     env.reset(seed=0, options={"scenario": scenario.name})
@@ -441,19 +458,7 @@ def run_env(config: EnvConfig, progress: bool = True) -> EnvRun:
     tau_d, gamma = config.time_headway, config.alpha
     # measures h̃ and the nearest barrier only
     meter = CBFFilter(model, obstacles, time_headway=tau_d, alpha=gamma, shield="off", **where)
-    wrapper = (
-        SafeActionWrapper(
-            env,
-            obstacles,
-            time_headway=config.time_headway,
-            alpha=config.alpha,
-            discretization=config.discretization,
-            shield=config.shield,
-            **where,
-        )
-        if config.filtered
-        else None
-    )
+    wrapper = _safe(env, obstacles, config, **where) if config.filtered else None
     robot_geoms = None if robot is None else resolve_robot(model, robot)
     env.reset(seed=config.seed)
     if wrapper is not None:

@@ -8,22 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mjcbf import simulate
 from mjcbf.cli import main
 from mjcbf.simulate import TRAJECTORY_KEYS
 
-SUMMARY_KEYS = {
-    "scenario",
-    "filter",
-    "steps",
-    "duration_s",
-    "min_V",
-    "min_h",
-    "violation_steps",
-    "filter_active_steps",
-    "max_correction",
-    "final_q",
-    "final_V",
-}
+# design.md's contract for `mjcbf simulate`'s summary.json (the paper's runs)
+SUMMARY_KEYS = set(simulate.SUMMARY_KEYS) | {"scenario", "final_q"}
 
 
 @pytest.mark.parametrize("filtered", [False, True])

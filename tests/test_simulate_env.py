@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from mjcbf import cli
+from mjcbf import cli, simulate
 from mjcbf.cli import main
 from mjcbf.simulate import (
     ENV_TRAJECTORY_KEYS,
@@ -23,20 +23,11 @@ from mjcbf.simulate import (
 from mjcbf.viz import figures, gl, video
 
 ARM7 = ["--env", "mjcbf/Arm7-v0", "--robot", "link1", "--obstacle", "obstacle"]
-SUMMARY_KEYS = {
+SUMMARY_KEYS = set(simulate.SUMMARY_KEYS) | {
     "env",
-    "filter",
-    "steps",
-    "duration_s",
-    "min_V",
-    "min_h",
-    "violation_steps",
-    "filter_active_steps",
-    "max_correction",
-    "final_V",
     "robot",
     "obstacles",
-}
+}  # an env run's summary.json
 LINKS = [f"link{i}_geom" for i in range(1, 8)]
 
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -144,6 +144,33 @@ def _zero_line(ax: Axes, text: str) -> None:
 def _time_axis(ax: Axes, runs: Sequence[AnyRun]) -> None:
     ax.set_xlim(0.0, max(float(run.trajectory["t"][-1]) for run in runs))
     ax.grid(True, alpha=0.3)
+
+
+def _applied_and_nominal(
+    ax: Any,
+    run: Any,
+    applied: Array,
+    nominal: Array,
+    label: str,
+    colour: str,
+    words: tuple[str, str, str],
+) -> None:
+    """The applied action (solid) and, for a filtered run, the nominal one (dashed) against t;
+    ``words``: the labels of the nominal, the applied, and the applied of an unfiltered run."""
+    t = run.trajectory["t"]
+    if run.config.filtered:
+        ax.plot(
+            t,
+            nominal,
+            color=colour,
+            linestyle="--",
+            linewidth=1.0,
+            alpha=0.8,
+            label=f"{label}: {words[0]}",
+        )
+        ax.plot(t, applied, color=colour, linewidth=1.5, label=f"{label}: {words[1]}")
+    else:  # nothing filters the nominal action: applied = nominal
+        ax.plot(t, applied, color=colour, linewidth=1.5, label=f"{label}: {words[2]}")
 
 
 def _zero_crossing_figure(
@@ -270,22 +297,10 @@ def torque_figure(
     for joint, ax in enumerate(axes):
         for run, label, colour in zip(runs, _labels(runs), _colours(runs), strict=True):
             gear = float(run.env.params.gear)
-            t = run.trajectory["t"]
             applied = gear * run.trajectory["u"][:, joint]
             nominal = gear * run.trajectory["u_nominal"][:, joint]
-            if run.config.filtered:
-                ax.plot(
-                    t,
-                    nominal,
-                    color=colour,
-                    linestyle="--",
-                    linewidth=1.0,
-                    alpha=0.8,
-                    label=f"{label}: nominal PD",
-                )
-                ax.plot(t, applied, color=colour, linewidth=1.5, label=f"{label}: applied")
-            else:  # nothing filters the PD torque: applied = nominal
-                ax.plot(t, applied, color=colour, linewidth=1.5, label=f"{label}: applied = PD")
+            words = ("nominal PD", "applied", "applied = PD")
+            _applied_and_nominal(ax, run, applied, nominal, label, colour, words)
         ax.axhline(0.0, color="black", linewidth=0.8, label="_zero")
         _time_axis(ax, runs)
         ax.set_ylabel(rf"$\tau_{joint + 1}$ [N·m]")
@@ -440,22 +455,9 @@ def ctrl_figure(
             ax.set_visible(False)
             continue
         for run, label, colour in zip(runs, _labels(runs), _colours(runs), strict=True):
-            t = run.trajectory["t"]
-            applied = run.trajectory["u"][:, a]
-            if run.config.filtered:
-                nominal = run.trajectory["u_nominal"][:, a]
-                ax.plot(
-                    t,
-                    nominal,
-                    color=colour,
-                    linestyle="--",
-                    linewidth=1.0,
-                    alpha=0.8,
-                    label=f"{label}: nominal û",
-                )
-                ax.plot(t, applied, color=colour, linewidth=1.5, label=f"{label}: applied u")
-            else:  # nothing filters the nominal action: applied = nominal
-                ax.plot(t, applied, color=colour, linewidth=1.5, label=f"{label}: u = û")
+            applied, nominal = run.trajectory["u"][:, a], run.trajectory["u_nominal"][:, a]
+            words = ("nominal û", "applied u", "u = û")
+            _applied_and_nominal(ax, run, applied, nominal, label, colour, words)
         _time_axis(ax, runs)
         name = model.actuator(a).name if a < model.nu else ""
         ax.set_title(name or f"actuator {a}", fontsize="small")
