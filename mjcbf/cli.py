@@ -232,7 +232,8 @@ def compare(args: argparse.Namespace) -> int:
 
     _check_mode(args)
     out = _out(args)
-    runs = [_run(args, filtered) for filtered in (False, True)]  # both, before anything is written
+    filtered = _run(args, True)  # first: it refuses a bad filter configuration at once
+    runs = [_run(args, False), filtered]  # both before anything is written
     for run, name in zip(runs, ("unfiltered", "filtered"), strict=True):
         save_run(run, out / name)
     files = _media(args, runs, out)

@@ -4,9 +4,8 @@ Gymnasium MuJoCo env under a policy (:func:`run_env`), and record every physics 
 from __future__ import annotations
 
 import json
-import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,10 +18,11 @@ from tqdm import tqdm
 from mjcbf.envs.scenarios import Scenario, get_scenario
 from mjcbf.envs.two_link_arm import TwoLinkArmEnv
 from mjcbf.errors import InvalidParameterError, UnknownNameError, UnsupportedModelError
+from mjcbf.policies import Policy, action_box, adversarial_policy, random_policy
 from mjcbf.safety.barriers import Sphere
 from mjcbf.safety.controllers import PDController
 from mjcbf.safety.filter import CBFFilter
-from mjcbf.safety.geometry import Geom, GeomPairs, Subtree, resolve_robot
+from mjcbf.safety.geometry import Geom, Subtree, resolve_robot
 from mjcbf.safety.monitor import SafetyMonitor
 from mjcbf.safety.wrapper import SafeActionWrapper
 from mjcbf.validate import positive
@@ -207,13 +207,7 @@ ENV_TRAJECTORY_KEYS = (
 
 POLICIES = ("adversarial", "random")
 ENV_TIME_HEADWAY, ENV_ALPHA = 0.2, 10.0  # [s], [1/s]: the defaults for an env run
-HOLD = 0.1  # [s] the random policy holds each action this long
 DEFAULT_ENV_DURATION = 2.0  # [s] when the env's spec has no episode length
-_POSITION_STEP = 1.0  # [rad or m] the Jacobian adversary's target offset for position servos
-_FAR = 1e6  # [m] distmax for the adversary's witness query: every pair is measured
-_TINY = 1e-9  # [m]
-
-Policy = Callable[[int, mujoco.MjData], Array]
 
 
 @dataclass(frozen=True)
@@ -299,114 +293,14 @@ def make_env(env_id: str) -> Any:
     return env
 
 
-def _action_box(env: Any) -> tuple[Array, Array]:
-    space = env.action_space
-    return np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
-
-
-def random_policy(env: Any, seed: int, n_ctrl: int) -> Policy:
-    """Actions uniform in the action space, each held :data:`HOLD` seconds, drawn from ``seed``."""
-    lo, hi = _action_box(env)
-    lo, hi = np.where(np.isfinite(lo), lo, -1.0), np.where(np.isfinite(hi), hi, 1.0)
-    period = float(env.model.opt.timestep) * int(env.frame_skip)
-    n_holds = math.ceil(n_ctrl * period / HOLD + 1e-9)
-    table = np.random.default_rng(seed).uniform(lo, hi, size=(n_holds, lo.size))
-
-    def policy(k: int, data: mujoco.MjData) -> Array:
-        return np.asarray(table[min(int(k * period / HOLD + 1e-9), n_holds - 1)])
-
-    return policy
-
-
-def towards_obstacle(
-    env: Any, obstacle: int, robot: tuple[int, ...] | None, point: str | None
-) -> Policy:
-    """The ctrl that pushes the robot towards geom ``obstacle``, at every control step.
-
-    The pushed point is the robot geoms' witness point nearest to the obstacle (``robot``), or
-    the point itself (``point``); n is the unit vector from it to the obstacle's witness point
-    (the geom's centre when they touch) and g = Jᵀ n its joint-space direction. Actuators on
-    joints get, scaled by s = gear sign · g_dof / ‖g‖∞: position servos (affine bias with
-    biasprm[1] < 0) the target q + :data:`_POSITION_STEP` · s, the others the middle of their
-    action range plus s times its half-width; every action is clipped to the action space.
-    """
-    from mjcbf.safety.dynamics import resolve_point
-    from mjcbf.safety.shapes import point_geom_distance
-
-    model = env.model
-    lo, hi = _action_box(env)
-    kind, pid = ("", -1) if point is None else resolve_point(model, point)
-    fromto, jac = np.zeros(6), np.zeros((3, model.nv))
-    normal_out, witness_out = np.zeros(3), np.zeros(3)
-    on_joint = (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT))
-    joint = [
-        int(model.actuator_trnid[a, 0]) if model.actuator_trntype[a] in on_joint else -1
-        for a in range(model.nu)
-    ]
-    position_like = [
-        model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_AFFINE
-        and model.actuator_biasprm[a, 1] < 0.0
-        for a in range(model.nu)
-    ]
-    mid = 0.5 * (np.where(np.isfinite(lo), lo, 0.0) + np.where(np.isfinite(hi), hi, 0.0))
-    half = 0.5 * np.where(np.isfinite(hi - lo), hi - lo, 2.0)
-
-    def push(data: mujoco.MjData) -> tuple[Array, Array, int]:
-        """(point pushed [m], unit direction to the obstacle, its body)."""
-        if robot is None:
-            p = data.site_xpos[pid] if kind == "site" else data.xpos[pid]
-            body = int(model.site_bodyid[pid]) if kind == "site" else pid
-            point_geom_distance(model, data, obstacle, np.asarray(p), normal_out, witness_out)
-            return np.array(p), -normal_out.copy(), body  # n points out of the obstacle
-        best, witness, other, body = math.inf, np.zeros(3), np.zeros(3), 0
-        for g in robot:
-            d = mujoco.mj_geomDistance(model, data, g, obstacle, _FAR, fromto)
-            if d < best:
-                best, body = d, int(model.geom_bodyid[g])
-                witness, other = fromto[:3].copy(), fromto[3:].copy()
-        gap = other - witness
-        norm = float(np.linalg.norm(gap))
-        if norm <= _TINY:
-            gap, norm = data.geom_xpos[obstacle] - witness, float(np.linalg.norm(gap))
-        return witness, gap / max(norm, _TINY), body
-
-    def policy(k: int, data: mujoco.MjData) -> Array:
-        p, n, body = push(data)
-        mujoco.mj_jac(model, data, jac, None, p, body)
-        g_q = jac.T @ n
-        scale = float(np.max(np.abs(g_q))) or 1.0
-        u = mid.copy()
-        for a, j in enumerate(joint):
-            if j < 0:
-                continue
-            s = float(np.sign(model.actuator_gear[a, 0])) * g_q[model.jnt_dofadr[j]] / scale
-            if position_like[a]:
-                u[a] = data.qpos[model.jnt_qposadr[j]] + _POSITION_STEP * s
-            else:
-                u[a] = mid[a] + half[a] * s
-        return np.asarray(np.clip(u, lo, hi))
-
-    return policy
-
-
 def make_policy(config: EnvConfig, env: Any, robot: tuple[int, ...] | None, n_ctrl: int) -> Policy:
-    """The nominal policy of an env run, from the env's state after its reset.
-
-    "adversarial": the constant position targets ``env.reaching_pose(c)`` (c the centre of the
-    first obstacle geom), clipped to the action space, when the env has ``reaching_pose``;
-    otherwise :func:`towards_obstacle`. "random": :func:`random_policy` from ``config.seed``.
-    """
+    """The nominal policy of an env run, from the env's state after its reset: "adversarial"
+    (``mjcbf.policies.adversarial_policy`` through the first obstacle geom) or "random"
+    (``mjcbf.policies.random_policy`` from ``config.seed``)."""
     if config.policy == "random":
-        return random_policy(env, config.seed, n_ctrl)
-    model, data = env.model, env.data
-    mujoco.mj_forward(model, data)
-    obstacle = model.geom(config.obstacles[0]).id
-    reaching_pose = getattr(env, "reaching_pose", None)
-    if callable(reaching_pose):
-        lo, hi = _action_box(env)
-        target = np.clip(np.asarray(reaching_pose(data.geom_xpos[obstacle].copy())), lo, hi)
-        return lambda k, d: target
-    return towards_obstacle(env, obstacle, robot, config.point)
+        return random_policy(env, np.random.default_rng(config.seed), n_ctrl)
+    obstacle = env.model.geom(config.obstacles[0]).id
+    return adversarial_policy(env, obstacle, robot, config.point)
 
 
 def _check_env_config(config: EnvConfig) -> None:
@@ -483,13 +377,8 @@ def run_env(config: EnvConfig, progress: bool = True) -> EnvRun:
         "fromto": np.full((n, 6), np.nan),
     }
     clearance = meter.clearance
-    pairs = [
-        (sl, c)
-        for c, sl in zip(clearance.constraints, clearance.slices, strict=True)
-        if isinstance(c, GeomPairs)
-    ]
     h_all, V_all = np.zeros(clearance.size), np.zeros(clearance.size)
-    lo, hi = _action_box(env)
+    lo, hi = action_box(env)
     infeasible = shielded = 0
     filter_times = []
     label = f"{config.env_id} {'filtered' if config.filtered else 'unfiltered'}"
@@ -515,10 +404,7 @@ def run_env(config: EnvConfig, progress: bool = True) -> EnvRun:
             mujoco.mj_forward(model, data)
             clearance.headways(data, meter.tau_d, h_all, V_all, True)
             rec["h"][row] = float(np.min(h_all))
-            nearest = int(np.argmin(V_all))
-            for sl, c in pairs:
-                if sl.start <= nearest < sl.stop:
-                    rec["fromto"][row] = c.witness(data, nearest - sl.start)[1]
+            rec["fromto"][row] = clearance.segment(data, int(np.argmin(V_all)))
             rec["qpos"][row], rec["qvel"][row] = data.qpos, data.qvel
             rec["mocap_pos"][row], rec["mocap_quat"][row] = data.mocap_pos, data.mocap_quat
             rec["u_nominal"][row], rec["u"][row], rec["active"][row] = u_nominal, u, active

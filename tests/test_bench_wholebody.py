@@ -13,6 +13,8 @@ import pytest
 
 from mjcbf.bench import wholebody
 from mjcbf.cli import main
+from mjcbf.policies import towards_obstacle
+from mjcbf.safety.geometry import Subtree, resolve_robot
 
 ROW_KEYS = {
     "filter",
@@ -113,8 +115,8 @@ def test_the_start_is_restored_exactly_for_each_filter() -> None:
 
 
 def test_the_fallback_adversary_drives_the_arm_into_the_box() -> None:
-    """Envs without ``reaching_pose`` get ``towards_obstacle``: ctrl within the action space,
-    and on Arm7 (seed 2) it takes the unfiltered arm inside the box within 1 s."""
+    """Envs without ``reaching_pose`` get ``mjcbf.policies.towards_obstacle``: ctrl within the
+    action space, and on Arm7 (seed 2) it takes the unfiltered arm inside the box within 1 s."""
     setup = wholebody.Setup(
         "mjcbf/Arm7-v0", "link1", ("obstacle",), False, False, 0.2, 10.0, 0, 1.0, 1
     )
@@ -122,7 +124,8 @@ def test_the_fallback_adversary_drives_the_arm_into_the_box() -> None:
     env.reset(seed=2)
     model, data = env.model, env.data
     lo, hi = np.asarray(env.action_space.low), np.asarray(env.action_space.high)
-    policy = wholebody.towards_obstacle(env, setup, model.geom("obstacle").id, lo, hi)
+    robot = resolve_robot(model, Subtree(setup.robot))
+    policy = towards_obstacle(env, model.geom("obstacle").id, robot, None)
     truth = wholebody.GroundTruth(model, setup)
     v_min = truth.measure(data)[0]
     assert v_min > 0.0

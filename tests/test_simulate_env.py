@@ -12,9 +12,9 @@ import pytest
 
 from mjcbf import cli, simulate
 from mjcbf.cli import main
+from mjcbf.policies import HOLD
 from mjcbf.simulate import (
     ENV_TRAJECTORY_KEYS,
-    HOLD,
     POLICIES,
     EnvConfig,
     EnvRun,

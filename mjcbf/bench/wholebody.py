@@ -47,7 +47,7 @@ import math
 import shlex
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -58,12 +58,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidParameterError, MjcbfError
+from mjcbf.policies import HOLD, Policy, action_box, adversarial_policy, random_policy
 from mjcbf.safety.geometry import Geom, Subtree, resolve_robot, self_collision_pairs
 from mjcbf.safety.monitor import SafetyMonitor
 from mjcbf.safety.wrapper import SafeActionWrapper
 
 Array = NDArray[np.float64]
-Policy = Callable[[int, mujoco.MjData], Array]
 
 SCHEMA = "mjcbf.bench.wholebody/1"
 FILTERS = ("none", "sampled+limits")
@@ -71,7 +71,6 @@ FILTER_NAMES = {"none": "no filter", "sampled+limits": "sampled-data + limits"}
 POLICIES = ("random", "adversarial")
 DEFAULT_ENV, DEFAULT_ROBOT, DEFAULT_OBSTACLES = "mjcbf/Arm7-v0", "link1", ("obstacle",)
 TIME_HEADWAY, ALPHA = 0.2, 10.0  # [s], [1/s]
-HOLD = 0.1  # [s] the random policy holds each ctrl this long
 DEFAULT_SIZE, QUICK_SIZE = (1000, 2.0), (4, 0.4)  # (episodes, duration [s])
 DEFAULT_OUT = Path("out/bench-wholebody")
 VIOLATIONS_DEFAULT_OUT = Path("benchmarks/results/violations")  # --out's default in violations.py
@@ -80,7 +79,6 @@ STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 ENV_STEP_CALLS_TOTAL, ENV_STEP_CALLS_MIN = 300, 20
 _MAX_TRIES = 1000
 _FAR = 1e6  # [m] distmax of the ground truth (as in SafetyMonitor): every pair is measured
-_POSITION_STEP = 1.0  # [rad or m] the fallback adversary's target offset for position actuators
 
 
 @dataclass(frozen=True)
@@ -175,84 +173,6 @@ class GroundTruth:
         return v_obstacle, float(v_self), v_limit
 
 
-def _action_box(env: Any) -> tuple[Array, Array]:
-    space = env.action_space
-    return np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
-
-
-def random_policy(env: Any, rng: np.random.Generator, n_ctrl: int) -> Policy:
-    """Ctrl uniform in the action space, each held ``HOLD`` seconds."""
-    lo, hi = _action_box(env)
-    period = float(env.model.opt.timestep) * int(env.frame_skip)
-    n_holds = math.ceil(n_ctrl * period / HOLD + 1e-9)
-    table = rng.uniform(lo, hi, size=(n_holds, lo.size))
-
-    def policy(k: int, data: mujoco.MjData) -> Array:
-        return np.asarray(table[min(int(k * period / HOLD + 1e-9), n_holds - 1)])
-
-    return policy
-
-
-def adversarial_policy(env: Any, setup: Setup) -> Policy:
-    """Position targets through the first obstacle (``reaching_pose``), else the fallback."""
-    model, data = env.model, env.data
-    lo, hi = _action_box(env)
-    mujoco.mj_forward(model, data)
-    obstacle = model.geom(setup.obstacles[0]).id
-    reaching_pose = getattr(env, "reaching_pose", None)
-    if callable(reaching_pose):
-        target = np.clip(np.asarray(reaching_pose(data.geom_xpos[obstacle].copy())), lo, hi)
-        return lambda k, d: target
-    return towards_obstacle(env, setup, obstacle, lo, hi)
-
-
-def towards_obstacle(env: Any, setup: Setup, obstacle: int, lo: Array, hi: Array) -> Policy:
-    """The fallback adversary for envs without ``reaching_pose`` (see the module docstring)."""
-    model = env.model
-    robot = resolve_robot(model, Subtree(setup.robot))
-    fromto, jac = np.zeros(6), np.zeros((3, model.nv))
-    on_joint = (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT))
-    joint = [
-        int(model.actuator_trnid[a, 0]) if model.actuator_trntype[a] in on_joint else -1
-        for a in range(model.nu)
-    ]
-    position_like = [
-        model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_AFFINE
-        and model.actuator_biasprm[a, 1] < 0.0
-        for a in range(model.nu)
-    ]
-    mid = 0.5 * (np.where(np.isfinite(lo), lo, 0.0) + np.where(np.isfinite(hi), hi, 0.0))
-    half = 0.5 * np.where(np.isfinite(hi - lo), hi - lo, 2.0)
-
-    def policy(k: int, data: mujoco.MjData) -> Array:
-        best, witness, normal, body = math.inf, np.zeros(3), np.zeros(3), 0
-        for g in robot:
-            d = mujoco.mj_geomDistance(model, data, g, obstacle, _FAR, fromto)
-            if d < best:
-                best, body = d, int(model.geom_bodyid[g])
-                witness, other = fromto[:3].copy(), fromto[3:].copy()
-                gap = other - witness
-                norm = float(np.linalg.norm(gap))
-                centre = data.geom_xpos[obstacle] - witness
-                normal = gap / norm if norm > 1e-9 else centre / max(np.linalg.norm(centre), 1e-9)
-        mujoco.mj_jac(model, data, jac, None, witness, body)
-        g_q = jac.T @ normal
-        u = mid.copy()
-        for a, j in enumerate(joint):
-            if j < 0:
-                continue
-            dof = int(model.jnt_dofadr[j])
-            scale = float(np.max(np.abs(g_q))) or 1.0
-            s = float(np.sign(model.actuator_gear[a, 0])) * g_q[dof] / scale
-            if position_like[a]:
-                u[a] = data.qpos[model.jnt_qposadr[j]] + _POSITION_STEP * s
-            else:
-                u[a] = mid[a] + half[a] * s
-        return np.asarray(np.clip(u, lo, hi))
-
-    return policy
-
-
 def _percentile_us(ns: NDArray[np.int64], q: float) -> float | None:
     return float(np.percentile(ns, q)) / 1e3 if ns.size else None
 
@@ -318,7 +238,7 @@ def env_step_ns(setup: Setup, seed: int, rng: np.random.Generator) -> NDArray[np
     """Wall times of the raw env's own ``step`` [ns], random actions, from the reset ``seed``."""
     env = make_env(setup.env_id)
     env.reset(seed=seed)
-    lo, hi = _action_box(env)
+    lo, hi = action_box(env)
     dtype = env.action_space.dtype
     out = np.empty(setup.env_step_calls, dtype=np.int64)
     clock = time.perf_counter_ns
@@ -364,7 +284,12 @@ def run_episode(setup: Setup, index: int) -> dict[str, Any]:
         policy = (
             random_policy(env, policy_rng(setup.seed, index), n_ctrl)
             if policy_name == "random"
-            else adversarial_policy(env, setup)
+            else adversarial_policy(
+                env,
+                env.model.geom(setup.obstacles[0]).id,
+                resolve_robot(env.model, Subtree(setup.robot)),
+                None,
+            )
         )
         filt = None
         if name != "none":
@@ -652,7 +577,7 @@ def run(args: argparse.Namespace) -> int:
     frame_skip, timestep = int(probe.frame_skip), float(probe.model.opt.timestep)
     probe.close()
     command = command_of(args, out)
-    machine = report.machine_info()
+    machine, code = report.machine_info(), report.code_info()  # the code the workers load
     tic = time.perf_counter()
     rows, episodes, timing = sweep(
         setup, n_episodes, args.backend, args.workers, args.address, progress=not args.quiet
@@ -680,7 +605,7 @@ def run(args: argparse.Namespace) -> int:
             "backend": args.backend,
         },
         "machine": machine,
-        "code": report.code_info(),
+        "code": code,
         "wall_time_s": wall,
         "timing": timing,
         "start_acceptance": unfiltered["start_acceptance"],

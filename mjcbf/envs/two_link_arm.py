@@ -15,7 +15,8 @@ from mjcbf.envs.cost import PhysicsStepCost
 from mjcbf.envs.model import ArmParameters, build_model
 from mjcbf.envs.scenarios import get_scenario
 from mjcbf.errors import InvalidParameterError
-from mjcbf.safety.monitor import SafetyMonitor
+from mjcbf.safety import kernels
+from mjcbf.safety.barriers import pack_obstacles
 
 _DEFAULT_SIZE = 640, 480
 _OBS_DIM = 13  # cos q (2), sin q (2), q̇ (2), r (2), end effector (2), obstacle centre (2), radius
@@ -126,7 +127,8 @@ class TwoLinkArmEnv(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
         self._obstacle_geom = self.model.geom("obstacle_geom").id
         self._ref1_mocap = int(self.model.body("reference_link1").mocapid[0])
         self._ref2_mocap = int(self.model.body("reference_link2").mocapid[0])
-        self._monitor = SafetyMonitor(self.model, self.obstacles, "end_effector")
+        # the obstacle as the filter's kernel reads it, refreshed from the attributes at each use
+        self._packed = pack_obstacles(self.obstacles)
 
     def _observation_space(self) -> spaces.Box:
         reach = self.params.l1 + self.params.l2
@@ -162,9 +164,12 @@ class TwoLinkArmEnv(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
         return self.data.site_xpos[self._site_id, :2].copy()
 
     def surface_distance(self) -> float:
-        """V = ‖p - y_o‖ - δ_o, recomputed from qpos by forward kinematics [m], by the same
-        ground truth as the wrapper's (``mjcbf.safety.monitor.SafetyMonitor``)."""
-        return self._monitor.distance(self.data)
+        """V = ‖p - y_o‖ - δ_o, recomputed from qpos by forward kinematics [m] for the current
+        ``obstacle_center`` and ``obstacle_radius``, by the filter's own kernel (the one place V
+        of a point and a sphere is computed)."""
+        self._packed.geoms[0, :2] = self.obstacle_center
+        self._packed.sizes[0] = self.obstacle_radius
+        return float(kernels.min_distance(self.end_effector(), *self._packed))
 
     @property
     def obstacles(self) -> tuple[Any, ...]:
@@ -237,7 +242,6 @@ class TwoLinkArmEnv(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
     def _apply_obstacle(self) -> None:
         self.data.mocap_pos[self._obstacle_mocap, :2] = self.obstacle_center
         self.model.geom_size[self._obstacle_geom, 0] = self.obstacle_radius
-        self._monitor = SafetyMonitor(self.model, self.obstacles, "end_effector")
 
     def _sample_safe_start(self) -> None:
         jacp = np.zeros((3, self.model.nv))

@@ -65,11 +65,10 @@ class FilterResult(NamedTuple):
 
     Attributes:
         u: Applied ctrl (always finite) [ctrl units]. Shape (nu,).
-        active: True when u differs from the nominal action (with force-limited actuators: from
-            the nominal clipped to the state's ctrl box, which gives the same forces now).
+        active: True when u differs from the nominal action.
         h: min over the barriers of h̃ = V + τ_d V̇ (Eq. 8) at the call [m].
         V: min over the barriers of the distance to the surface [m].
-        correction: ‖u − û‖ [ctrl units] (û as for ``active``).
+        correction: ‖u − û‖ [ctrl units].
         feasible: True when u keeps the filter's guarantee for the coming control period: its
             rows hold within the ctrl box, or, with the braking shield, u leads to a certified
             state (the rows alone may then be missed: ``slack`` > 0). False: the best effort.
@@ -363,27 +362,69 @@ class CBFFilter:
             raise InvalidActionError(f"u_nominal must be {self.nu} finite numbers, got {u_hat!r}")
         if self._rows_gain is not None:  # several rows, continuous, α linear: compiled rows
             return self._filter_rows(data, u_hat, self._rows_gain)
+        lo, hi = self._box_at(data)
+        if (
+            self.box.moves
+        ):  # force limits: û passes unchanged when its own (clamped) forces are safe
+            passes, headways = self._nominal_passes(data, u_hat, lo, hi)
+            if passes:
+                u = self._clip(u_hat, *self._static_box())
+                self._last_u = u if self._prediction is not None else None
+                return self._finish(data, u_hat, Solution(u, True, 0.0, "nominal"), headways)
+        # With force limits, the QP stays closest to û clipped to the state's box: the ctrl that
+        # gives û's (clamped) actuator forces at the sample.
+        u_obj = self._clip(u_hat, lo, hi) if self.box.moves else u_hat
         # Sampled-data rows are linearized where the answer is expected: at the previous answer
         # (the filter's answer moves little between control periods), else at û clipped.
-        lo, hi = self._box_at(data)
-        # With force limits, û is first clipped to the state's box: the ctrl that gives û's
-        # (clamped) actuator forces now. The QP stays closest to that, and a saturating nominal
-        # alone is no intervention.
-        u_hat = self._clip(u_hat, lo, hi) if self.box.moves else u_hat
-        u_ref = self._clip(u_hat if self._last_u is None else self._last_u, lo, hi)
-        qp, headways = self.build_qp(data, u_hat, u_ref)
+        u_ref = self._clip(u_obj if self._last_u is None else self._last_u, lo, hi)
+        qp, headways = self.build_qp(data, u_obj, u_ref)
         solution = self._solve(qp)
         if self._prediction is not None and np.max(np.abs(solution.u - u_ref)) > _RELINEARIZE:
             # The one-period map is affine in u only to first order: re-linearize once at the
             # answer, so that what remains is quadratic in the (small) change of the answer.
-            qp, headways = self.build_qp(data, u_hat, solution.u, headways)
+            qp, headways = self.build_qp(data, u_obj, solution.u, headways)
             solution = self._solve(qp)
         self._last_u = solution.u if self._prediction is not None else None
+        return self._finish(data, u_hat, solution, headways)
+
+    def _finish(
+        self,
+        data: mujoco.MjData,
+        u_hat: Array,
+        solution: Solution,
+        headways: tuple[Array, Array],
+    ) -> FilterResult:
+        """The result (measured against û), the nearest barrier, then the shield if any."""
         h, V = headways
         result = _result(u_hat, solution, float(np.min(h)), float(np.min(V)))
         self._nearest = int(np.argmin(V))
         result = result._replace(nearest=self.clearance.names[self._nearest])
         return result if self.shield is None else self._shielded(data, u_hat, result)
+
+    def _static_box(self) -> tuple[Array | None, Array | None]:
+        return self.bounds if self.bounds is not None else (None, None)
+
+    def _nominal_passes(
+        self, data: mujoco.MjData, u_hat: Array, lo: Array | None, hi: Array | None
+    ) -> tuple[bool, tuple[Array, Array]]:
+        """Whether û itself meets the condition, with the forces MuJoCo will apply (clamped),
+        and (h̃, V) at the state. Sampled: on MuJoCo's prediction with û held (exact, no
+        linearization). Continuous: the rows at û clipped to the state's box, which gives the
+        same forces at the sample."""
+        if self._prediction is None:
+            rows = self.rows(data)
+            u = self._clip(u_hat, lo, hi)
+            ok = all(float(r.L @ u) + r.a + self.alpha(r.h) >= 0.0 for r in rows)
+            if self.box.has_rows:
+                A, b = self.box.rows(data)
+                ok = ok and bool(np.all(A @ u >= b))
+            return ok, (np.array([r.h for r in rows]), np.array([r.V for r in rows]))
+        h, V = self._headways(data)
+        h_next, V_next = self._prediction.predict(data, self._clip(u_hat, *self._static_box()))
+        target = h - self.period * np.array([self.alpha(hk) for hk in h.tolist()])
+        margin = LINEARIZATION_MARGIN
+        ok = bool(np.all(h_next >= target + margin) and np.all(V_next >= margin))
+        return ok, (h, V)
 
     def _shielded(self, data: mujoco.MjData, u_hat: Array, result: FilterResult) -> FilterResult:
         """The QP's answer through the braking shield (``mjcbf.safety.shield``)."""

@@ -253,10 +253,9 @@ class PointObstacles(Constraint):
         return float(kernels.min_distance(self.dynamics.position(data), *self.packed))
 
     def segment(self, data: mujoco.MjData, k: int) -> Array:
-        p = np.asarray(self.dynamics.position(data), dtype=np.float64)
-        V = np.zeros(self.size)
-        kernels.surface_normals(p, *self.packed, V, self._N)
-        return np.concatenate([p, p - V[k] * self._N[k]])
+        out = np.empty(6)
+        kernels.witness_segment(self.dynamics.position(data), *self.packed, k, out)
+        return out
 
     def travel_gains(self, data: mujoco.MjData) -> Array:
         """‖J‖₂ of the point for every obstacle (the point's displacement in any direction)."""

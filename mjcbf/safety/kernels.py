@@ -287,6 +287,16 @@ def surface_normals(p, kinds, geoms, dims, sizes, V, N):
 
 
 @njit(cache=True, nogil=True)
+def witness_segment(p, kinds, geoms, dims, sizes, k, out):
+    """The point p and its nearest point on obstacle k's surface, p − V n, into out (6,)."""
+    n = np.zeros(3)
+    V, _ = _surface(p, kinds[k], geoms[k], dims[k], sizes[k], n)
+    for r in range(3):
+        out[r] = p[r]
+        out[3 + r] = p[r] - V * n[r]
+
+
+@njit(cache=True, nogil=True)
 def min_distance(p, kinds, geoms, dims, sizes):
     """min over obstacles of V at p [m] (negative inside)."""
     n = np.zeros(3)

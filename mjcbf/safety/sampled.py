@@ -91,6 +91,12 @@ class OnePeriodPrediction:
             clearance.headways(s, self.tau_d, h, out, j == last)
         return h, V
 
+    def predict(self, data: mujoco.MjData, u: Array) -> tuple[Array, Array]:
+        """(h̃ at the period's end, V after each physics step) with ctrl u held, from the state of
+        ``data`` (not changed): one simulated period."""
+        mujoco.mj_getState(self.model, data, self._state, self._spec)
+        return self._simulate(u)
+
     def linearize(self, data: mujoco.MjData, u_ref: Array, hi: Array | None = None) -> Prediction:
         """The prediction at ``u_ref`` and its one-sided finite-difference derivative in u (a
         step up, or down where it would pass ``hi``, default the ctrlrange)."""
