@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mjcbf.bench.episodes import OBSTACLE_DISTANCE, OBSTACLE_RADIUS
+from mjcbf.bench.report import FilterTally, fmt, table
 from mjcbf.safety.barriers import Sphere
 from mjcbf.safety.monitor import SafetyMonitor
 from mjcbf.safety.wrapper import SafeActionWrapper
@@ -233,8 +234,7 @@ def run_episode(start: Start, filter_name: str, duration: float) -> dict[str, An
     n_ctrl = round(duration / (dt * n_sub))
     V = np.empty(n_ctrl * n_sub)
     filter_ns = np.zeros(n_ctrl, dtype=np.int64)
-    active = infeasible = shielded = 0
-    correction = 0.0
+    tally = FilterTally()
     clock = time.perf_counter_ns
     for k in range(n_ctrl):
         mujoco.mj_forward(model, data)
@@ -243,12 +243,7 @@ def run_episode(start: Start, filter_name: str, duration: float) -> dict[str, An
             tic = clock()
             u = wrapper.filter_action(u)
             filter_ns[k] = clock() - tic
-            result = wrapper.last_result
-            assert result is not None
-            active += int(result.active)
-            infeasible += int(not result.feasible)
-            shielded += int(result.shield is not None and result.shield.weight > 0.0)
-            correction += result.correction
+            tally.add(wrapper.last_result)
         data.ctrl[:] = u
         for j in range(k * n_sub, (k + 1) * n_sub):
             mujoco.mj_step(model, data)
@@ -263,10 +258,7 @@ def run_episode(start: Start, filter_name: str, duration: float) -> dict[str, An
         "physics_steps": int(V.size),
         "violation_steps": int(np.count_nonzero(violating)),
         "min_V_m": float(V.min()),
-        "active_steps": active,
-        "shield_steps": shielded,
-        "infeasible_steps": infeasible,
-        "correction_sum": correction,
+        **tally.record(),
         "filter_us_median": float(np.median(filter_ns)) / 1e3 if wrapper is not None else None,
         "filter_us_p99": float(np.percentile(filter_ns, 99)) / 1e3 if wrapper is not None else None,
     }
@@ -397,26 +389,34 @@ def sweep(
     return rows, records, starts
 
 
-def _fmt(value: float | None, fmt: str) -> str:
-    return "–" if value is None else format(value, fmt)
-
-
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     """The rows as a Markdown table."""
-    head = (
-        "| env | T | filter | episodes | violating episodes | violating steps | min V [m] | "
-        "infeasible steps | intervention | mean ‖u − û‖ | filter [µs] | env step [µs] | ratio |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    header = (
+        "env | T | filter | episodes | violating episodes | violating steps | min V [m]"
+        " | infeasible steps | intervention | mean ‖u − û‖ | filter [µs] | env step [µs]"
+        " | ratio"
+    ).split(" | ")
+    return table(
+        header,
+        [
+            (
+                r["env"],
+                f"{r['period_ms']} ms",
+                FILTER_NAMES[r["filter"]],
+                str(r["episodes"]),
+                str(r["violating_episodes"]),
+                str(r["violation_steps"]),
+                f"{r['min_V_m']:.3g}",
+                fmt(r["infeasible_steps"], "d"),
+                fmt(r["intervention_rate"], ".1%"),
+                fmt(r["mean_correction"], ".3f"),
+                fmt(r["filter_us_median"], ".0f"),
+                f"{r['env_step_us_median']:.0f}",
+                fmt(r["filter_over_env_step"], ".1f"),
+            )
+            for r in rows
+        ],
     )
-    lines = [
-        f"| {r['env']} | {r['period_ms']} ms | {FILTER_NAMES[r['filter']]} | {r['episodes']} | "
-        f"{r['violating_episodes']} | {r['violation_steps']} | {r['min_V_m']:.3g} | "
-        f"{_fmt(r['infeasible_steps'], 'd')} | {_fmt(r['intervention_rate'], '.1%')} | "
-        f"{_fmt(r['mean_correction'], '.3f')} | {_fmt(r['filter_us_median'], '.0f')} | "
-        f"{r['env_step_us_median']:.0f} | {_fmt(r['filter_over_env_step'], '.1f')} |"
-        for r in rows
-    ]
-    return head + "\n".join(lines) + "\n"
 
 
 def plot_min_V(

@@ -178,8 +178,44 @@ def code_info() -> dict[str, Any]:
     return info
 
 
-def _num(value: float | None, fmt: str, scale: float = 1.0) -> str:
-    return "–" if value is None else format(value * scale, fmt)
+class FilterTally:
+    """What a filter did over an episode, one :meth:`add` per control step: the steps where it
+    acted, where it was infeasible and where the braking shield moved its answer, and the sum
+    of its corrections ‖u − û‖."""
+
+    def __init__(self) -> None:
+        self.active = self.infeasible = self.shielded = 0
+        self.correction = 0.0
+
+    def add(self, result: Any) -> None:
+        """Count one ``FilterResult``."""
+        self.active += int(result.active)
+        self.infeasible += int(not result.feasible)
+        self.shielded += int(result.shield is not None and result.shield.weight > 0.0)
+        self.correction += float(result.correction)
+
+    def record(self) -> dict[str, Any]:
+        """The episode record's keys: active_steps, shield_steps, infeasible_steps and
+        correction_sum."""
+        return {
+            "active_steps": self.active,
+            "shield_steps": self.shielded,
+            "infeasible_steps": self.infeasible,
+            "correction_sum": self.correction,
+        }
+
+
+def fmt(value: float | None, spec: str, scale: float = 1.0) -> str:
+    """``value · scale`` formatted by ``spec``, or "–" for None (not measured)."""
+    if value is None:
+        return "–"
+    return format(value if scale == 1.0 else value * scale, spec)
+
+
+def table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> str:
+    """A Markdown table: the header row, the separator, one row per entry of ``lines``."""
+    rows = [header, ["---"] * len(header), *lines]
+    return "\n".join("| " + " | ".join(row) + " |" for row in rows) + "\n"
 
 
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -198,15 +234,15 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
             f"| {r['family']} | {r['period_ms']} | {r['episodes']} | "
             f"{r['violation_rate']:.1%} ({lo:.0%}–{hi:.0%}) | "
             f"{r['violating_step_fraction']:.2%} | "
-            f"{_num(r['max_penetration_m'], '.3g', 1e3)} | "
-            f"{_num(r['mean_violation_duration_s'], '.3g')} | "
-            f"{_num(r['mean_time_to_first_violation_s'], '.2f')} | "
-            f"{_num(r['intervention_rate'], '.1%')} | "
+            f"{fmt(r['max_penetration_m'], '.3g', 1e3)} | "
+            f"{fmt(r['mean_violation_duration_s'], '.3g')} | "
+            f"{fmt(r['mean_time_to_first_violation_s'], '.2f')} | "
+            f"{fmt(r['intervention_rate'], '.1%')} | "
             + (
                 f"{r['mean_correction_Nm']:.3g} / {r['max_correction_Nm']:.3g} | "
                 f"{r['infeasible_steps']} | {r['left_safe_set_episodes']} | "
                 f"{r['solver_failures']} | "
-                f"{_num(r['filter_time_p50_us'], '.0f')} / {_num(r['filter_time_p99_us'], '.0f')} |"
+                f"{fmt(r['filter_time_p50_us'], '.0f')} / {fmt(r['filter_time_p99_us'], '.0f')} |"
                 if filtered
                 else "– | – | – | – | – |"
             )

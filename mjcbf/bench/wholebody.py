@@ -57,6 +57,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from mjcbf.bench.report import FilterTally, fmt, table
 from mjcbf.errors import InvalidParameterError, MjcbfError
 from mjcbf.policies import HOLD, Policy, action_box, adversarial_policy, random_policy
 from mjcbf.safety.geometry import Geom, Subtree, resolve_robot, self_collision_pairs
@@ -189,8 +190,7 @@ def simulate(
     n_sub = int(env.frame_skip)
     V = np.empty((n_ctrl * n_sub, 3))
     filter_ns = np.zeros(n_ctrl if wrapper is not None else 0, dtype=np.int64)
-    active = infeasible = shielded = 0
-    correction = 0.0
+    tally = FilterTally()
     clock, step, measure = time.perf_counter_ns, mujoco.mj_step, truth.measure
     for k in range(n_ctrl):
         mujoco.mj_forward(model, data)
@@ -199,12 +199,7 @@ def simulate(
             tic = clock()
             u = wrapper.filter_action(u)
             filter_ns[k] = clock() - tic
-            result = wrapper.last_result
-            assert result is not None
-            active += int(result.active)
-            infeasible += int(not result.feasible)
-            shielded += int(result.shield is not None and result.shield.weight > 0.0)
-            correction += float(result.correction)
+            tally.add(wrapper.last_result)
         data.ctrl[:] = u
         for j in range(k * n_sub, (k + 1) * n_sub):
             step(model, data)
@@ -224,10 +219,7 @@ def simulate(
         if not truth.joint_limits
         else int(np.count_nonzero(v_limit < 0.0)),
         "limit_min_distance": None if not truth.joint_limits else float(v_limit.min()),
-        "active_steps": active if wrapper is not None else None,
-        "shield_steps": shielded if wrapper is not None else None,
-        "infeasible_steps": infeasible if wrapper is not None else None,
-        "correction_sum": correction if wrapper is not None else None,
+        **{k: (v if wrapper is not None else None) for k, v in tally.record().items()},
         "filter_us_median": _percentile_us(filter_ns, 50),
         "filter_us_p99": _percentile_us(filter_ns, 99),
     }
@@ -439,31 +431,37 @@ def sweep(
     return rows, episodes, timing
 
 
-def _fmt(value: float | None, fmt: str) -> str:
-    return "–" if value is None else format(value, fmt)
-
-
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     """The rows as a Markdown table."""
-    head = (
-        "| filter | episodes | violating episodes | violating steps | min V [m] | "
-        "self-collision violating steps | joint-limit violating steps | infeasible steps | "
-        "active | mean ‖u − û‖ | filter p50 [µs] | filter p99 [µs] | env step [µs] | ratio | "
-        "start acceptance |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+    header = (
+        "filter | episodes | violating episodes | violating steps | min V [m]"
+        " | self-collision violating steps | joint-limit violating steps"
+        " | infeasible steps | active | mean ‖u − û‖ | filter p50 [µs] | filter p99 [µs]"
+        " | env step [µs] | ratio | start acceptance"
+    ).split(" | ")
+    return table(
+        header,
+        [
+            (
+                FILTER_NAMES[r["filter"]],
+                str(r["episodes"]),
+                str(r["violating_episodes"]),
+                str(r["violation_steps"]),
+                f"{r['min_V_m']:.3g}",
+                fmt(r["self_collision_violation_steps"], "d"),
+                fmt(r["joint_limit_violation_steps"], "d"),
+                fmt(r["infeasible_steps"], "d"),
+                fmt(r["active_rate"], ".1%"),
+                fmt(r["mean_correction"], ".3f"),
+                fmt(r["filter_us_median"], ".0f"),
+                fmt(r["filter_us_p99"], ".0f"),
+                f"{r['env_step_us_median']:.0f}",
+                fmt(r["filter_over_env_step"], ".1f"),
+                f"{r['start_acceptance']:.1%}",
+            )
+            for r in rows
+        ],
     )
-    lines = [
-        f"| {FILTER_NAMES[r['filter']]} | {r['episodes']} | {r['violating_episodes']} | "
-        f"{r['violation_steps']} | {r['min_V_m']:.3g} | "
-        f"{_fmt(r['self_collision_violation_steps'], 'd')} | "
-        f"{_fmt(r['joint_limit_violation_steps'], 'd')} | {_fmt(r['infeasible_steps'], 'd')} | "
-        f"{_fmt(r['active_rate'], '.1%')} | {_fmt(r['mean_correction'], '.3f')} | "
-        f"{_fmt(r['filter_us_median'], '.0f')} | {_fmt(r['filter_us_p99'], '.0f')} | "
-        f"{r['env_step_us_median']:.0f} | {_fmt(r['filter_over_env_step'], '.1f')} | "
-        f"{r['start_acceptance']:.1%} |"
-        for r in rows
-    ]
-    return head + "\n".join(lines) + "\n"
 
 
 def plot_min_V(episodes: Sequence[dict[str, Any]], path: Path) -> None:
@@ -637,7 +635,7 @@ def run(args: argparse.Namespace) -> int:
         f"{args.workers} workers ({args.backend}). Start acceptance "
         f"{results['start_acceptance']:.1%} ({n_episodes} of {results['start_tries']} resets "
         "certified). Unfiltered violating share of the adversarial episodes: "
-        f'{_fmt(share, ".1%")} (required ≥ 1/3). "–": not measured or not applicable.\n\n'
+        f'{fmt(share, ".1%")} (required ≥ 1/3). "–": not measured or not applicable.\n\n'
         + table
         + "\n"
         + doc
@@ -650,7 +648,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{n_episodes} episodes x {len(FILTERS)} filters of {duration:g} s in {wall:.1f} s "
             f"wall; start acceptance {results['start_acceptance']:.1%}; unfiltered adversarial "
-            f"violation share {_fmt(share, '.1%')}; wrote {out}"
+            f"violation share {fmt(share, '.1%')}; wrote {out}"
         )
     if args.quick and unfiltered["violating_episodes"] == 0:
         print("mjcbf: error: the unfiltered row did not violate", file=sys.stderr)
