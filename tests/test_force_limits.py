@@ -121,7 +121,11 @@ def test_coupling_rows_are_the_joints_actuatorfrcrange() -> None:
 
 
 @pytest.mark.parametrize("discretization", ["continuous", "sampled"])
-def test_the_filter_answers_inside_the_force_box(discretization: str) -> None:
+def test_the_filter_passes_a_safe_nominal_and_answers_inside_the_force_box(
+    discretization: str,
+) -> None:
+    """A nominal whose own (clamped) forces are safe passes unchanged, even beyond the force box;
+    otherwise the answer lies in the box and meets the coupling rows."""
     cbf = CBFFilter(
         MODEL,
         [Geom("box")],
@@ -133,16 +137,24 @@ def test_the_filter_answers_inside_the_force_box(discretization: str) -> None:
         shield="off",
     )
     rng = np.random.default_rng(1)
-    for _ in range(20):
+    passed = answered = 0
+    for _ in range(60):
         data = _data(tuple(rng.uniform(-1, 1, 2)), tuple(rng.uniform(-1, 1, 2)))
         if cbf.clearance.min_distance(data) < 0.02:
             continue
-        result = cbf.filter(data, rng.uniform(-3, 3, 3))
+        u_hat = rng.uniform(-3, 3, 3)
+        result = cbf.filter(data, u_hat)
+        if result.solver == "nominal":  # û passed (clipped to the ctrlrange only)
+            np.testing.assert_array_equal(result.u, np.clip(u_hat, *cbf.bounds))  # type: ignore[misc]
+            passed += 1
+            continue
         lo, hi = cbf.box.at(data)
         assert np.all(result.u >= lo - 1e-9) and np.all(result.u <= hi + 1e-9)
         A, b = cbf.box.rows(data)
         if result.feasible:
             assert np.all(A @ result.u >= b - 1e-6)
+        answered += 1
+    assert passed > 0 and answered > 0
 
 
 def test_force_limited_arm_with_the_shield_stays_out_under_an_adversary() -> None:

@@ -259,7 +259,12 @@ class PointDynamics(AffineDynamics):
             p = data.xpos[self.id]
             mujoco.mj_jacBody(m, data, self._jacp, None, self.id)
         mujoco.mj_jacDot(m, data, self._jacdot, None, p, self.body)
-        self.solve(data)
+        # solve(data) written out: the paper's hot path
+        if not self.actuators.constant or self._pinned_last:
+            self._rhs[: self._nu] = self.actuators.B(data).T
+            self._pinned_last = False
+        self.actuators.nonctrl_forces(data, self._c)
+        mujoco.mj_solveM(m, data, self.sol, self._rhs)
         return p
 
     def evaluate(self, data: mujoco.MjData) -> PointState:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import mujoco
 import numpy as np
@@ -19,6 +19,7 @@ from mjcbf.safety.barriers import (
     Sphere,
     barrier_rows,
     check_obstacles,
+    pack_obstacles,
 )
 from mjcbf.safety.bounds import Bounds, CtrlBox, resolve_ctrl_bounds
 from mjcbf.safety.dynamics import AffineDynamics, PointDynamics
@@ -229,6 +230,8 @@ class CBFFilter:
         self._auto_solver = solver == "auto"
         self._full_solver: OsqpQP | None = None
         self._packed = point_only.packed if point_only is not None else None
+        # the compiled paths' obstacles (taken only when self._point_only)
+        self._compiled = self._packed if self._packed is not None else pack_obstacles(())
         # γ of a linear α(h̃) = γ h̃ for the compiled paths (continuous rows, solver "auto"):
         # one row solved in the kernel, or several rows from the kernel; None: the general path
         compiled = (
@@ -245,6 +248,7 @@ class CBFFilter:
         self._one_row_solver = "closed_form" if self.bounds is None else "closed_form_box"
         self._last_u: Array | None = None
         self._nearest = 0  # the barrier of least V at the last call
+        self._only_name = self.clearance.names[0] if self.clearance.size else ""
         self._qp_solver: MultiRowSolver
         if solver == "auto":
             self._qp_solver = DaqpQP(self.nu)
@@ -446,12 +450,11 @@ class CBFFilter:
 
     def _filter_one_row(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
         """The hot path: MuJoCo queries, then one compiled kernel for the row and projection."""
-        dyn = self.dynamics
-        assert isinstance(dyn, PointDynamics) and self._packed is not None
+        dyn = cast(PointDynamics, self.dynamics)  # the compiled paths: a point (constructor)
         p = dyn.prepare(data)
         u = np.empty(self.nu)
         code, slack, correction, h, V = kernels.filter_one_row(
-            p, dyn.jacs, data.qvel, dyn.sol, *self._packed, self.tau_d, gain, u_hat, self._box, u
+            p, dyn.jacs, data.qvel, dyn.sol, *self._compiled, self.tau_d, gain, u_hat, self._box, u
         )
         if code == 2:
             raise InvalidActionError(f"u_nominal must be {self.nu} finite numbers, got {u_hat!r}")
@@ -467,17 +470,16 @@ class CBFFilter:
             status=("filtered" if active else "nominal") if feasible else "infeasible",
             slack=slack,
             solver=self._one_row_solver,
-            nearest=self.clearance.names[0],
+            nearest=self._only_name,
         )
 
     def _filter_rows(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
         """Several obstacles: the rows from one compiled kernel, then the QP."""
-        dyn, m = self.dynamics, self.clearance.size
-        assert isinstance(dyn, PointDynamics) and self._packed is not None
+        dyn, m = cast(PointDynamics, self.dynamics), self.clearance.size
         p = dyn.prepare(data)
         L, b, h, V = np.empty((m, self.nu)), np.empty(m), np.empty(m), np.empty(m)
         kernels.cbf_rows(
-            p, dyn.jacs, data.qvel, dyn.sol, *self._packed, self.tau_d, gain, L, b, h, V
+            p, dyn.jacs, data.qvel, dyn.sol, *self._compiled, self.tau_d, gain, L, b, h, V
         )
         lo, hi = self.bounds if self.bounds is not None else (None, None)
         solution = self._solve_rows(QP(u_nominal=u_hat, L=L, b=b, lo=lo, hi=hi), self._qp_solver)
