@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from mjcbf.envs.model import ArmParameters, build_model
 from mjcbf.errors import InvalidActionError, InvalidParameterError, UnknownNameError
 from mjcbf.safety import CBFFilter, HalfSpace, Sphere
+from mjcbf.safety.conditions import SampledCondition
 
 MODEL = build_model(ArmParameters(gravity=9.81))
 OBSTACLE = Sphere((0.0, -2.0), 0.2)
@@ -135,8 +136,8 @@ def test_sampled_data_row_predicts_the_next_step(rng: np.random.Generator) -> No
     rad/s, |Δu| ≤ 0.3, i.e. 30 N m): at most 1.2e-4 m per ctrl² for h̃, 1.7e-8 m per ctrl² for V;
     the tolerances are 3e-4 and 5e-8 per ctrl², plus round-off."""
     cbf = CBFFilter(MODEL, [OBSTACLE, Sphere((1.0, 0.5), 0.3)], discretization="sampled")
-    pred = cbf._prediction
-    assert pred is not None
+    assert isinstance(cbf.condition, SampledCondition)
+    pred = cbf.condition.prediction
     for _ in range(20):
         data = _at(MODEL, rng.uniform(-np.pi, np.pi, 2), rng.uniform(-2, 2, 2))
         u_ref = rng.uniform(-1, 1, 2)

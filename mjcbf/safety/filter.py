@@ -22,6 +22,7 @@ from mjcbf.safety.barriers import (
     pack_obstacles,
 )
 from mjcbf.safety.bounds import Bounds, CtrlBox, resolve_ctrl_bounds
+from mjcbf.safety.conditions import ContinuousCondition, SampledCondition
 from mjcbf.safety.dynamics import AffineDynamics, PointDynamics
 from mjcbf.safety.geometry import (
     Clearance,
@@ -49,7 +50,7 @@ from mjcbf.safety.qp import (
     project_halfspace_box,
     row_slack,
 )
-from mjcbf.safety.sampled import LINEARIZATION_MARGIN, OnePeriodPrediction
+from mjcbf.safety.sampled import OnePeriodPrediction
 from mjcbf.safety.shield import BrakingShield, Certificate, ShieldResult
 from mjcbf.validate import positive
 
@@ -210,11 +211,6 @@ class CBFFilter:
                 f"action over the control period), got discretization={discretization!r}"
             )
         self.period = float(model.opt.timestep) * int(period_steps)  # T [s]
-        self._prediction = (
-            OnePeriodPrediction(model, self.clearance, tau_d, int(period_steps))
-            if discretization == "sampled"
-            else None
-        )
         use_shield = discretization == "sampled" and (
             shield == "on" or (shield == "auto" and self.box.bounded)
         )
@@ -232,6 +228,17 @@ class CBFFilter:
         self._packed = point_only.packed if point_only is not None else None
         # the compiled paths' obstacles (taken only when self._point_only)
         self._compiled = self._packed if self._packed is not None else pack_obstacles(())
+        self.condition: ContinuousCondition | SampledCondition = (
+            SampledCondition(
+                self.alpha,
+                self.period,
+                OnePeriodPrediction(model, self.clearance, tau_d, int(period_steps)),
+                self._headways,
+                prune=self._packed is None,
+            )
+            if discretization == "sampled"
+            else ContinuousCondition(self.alpha, self.rows)
+        )
         # γ of a linear α(h̃) = γ h̃ for the compiled paths (continuous rows, solver "auto"):
         # one row solved in the kernel, or several rows from the kernel; None: the general path
         compiled = (
@@ -315,27 +322,13 @@ class CBFFilter:
         when already computed (they do not depend on u).
         """
         lo, hi = self._box_at(data)
-        if self._prediction is None:  # dh̃/dt + α(h̃) ≥ 0 (Eq. 6 with Eqs. 12-13)
-            rows = self.rows(data)
-            L = np.array([row.L for row in rows])
-            b = np.array([-(row.a + self.alpha(row.h)) for row in rows])
-            h, V = np.array([r.h for r in rows]), np.array([r.V for r in rows])
-            return build_qp(u_nominal, *self._with_coupling(data, L, b), lo, hi), (h, V)
-        h, V = self._headways(data) if headways is None else headways
         u_ref = self._clip(u_nominal, lo, hi) if u_ref is None else u_ref
-        pred = self._prediction.linearize(data, u_ref, hi)
-        target = np.array([hk - self.period * self.alpha(hk) for hk in h.tolist()])
-        L = np.vstack([pred.dh_du, pred.dV_du])
-        b = np.concatenate([target - pred.h, -pred.V]) + LINEARIZATION_MARGIN + L @ u_ref
-        m = h.size
-        L_h, L_V, b_h, b_V = L[:m], L[m:], b[:m], b[m:]
-        if self._packed is None and lo is not None and hi is not None:
-            L_V, b_V = _drop_slack_rows(L_V, b_V, lo, hi)  # rows that hold for every u in the box
-        L_h, b_h = self._with_coupling(data, L_h, b_h)
-        return build_qp(u_nominal, np.vstack([L_h, L_V]), np.concatenate([b_h, b_V]), lo, hi), (
-            h,
-            V,
+        rows = self.condition.rows(data, u_ref, lo, hi, headways)
+        L, b = self._with_coupling(data, rows.L, rows.b)
+        qp = build_qp(
+            u_nominal, np.vstack([L, rows.L_more]), np.concatenate([b, rows.b_more]), lo, hi
         )
+        return qp, rows.headways
 
     def _with_coupling(self, data: mujoco.MjData, L: Array, b: Array) -> tuple[Array, Array]:
         """The rows with the joints' ``actuatorfrcrange`` rows appended."""
@@ -373,7 +366,7 @@ class CBFFilter:
             passes, headways = self._nominal_passes(data, u_hat, lo, hi)
             if passes:
                 u = self._clip(u_hat, *self._static_box())
-                self._last_u = u if self._prediction is not None else None
+                self._last_u = u if self.condition.relinearizes else None
                 return self._finish(data, u_hat, Solution(u, True, 0.0, "nominal"), headways)
         # With force limits, the QP stays closest to û clipped to the state's box: the ctrl that
         # gives û's (clamped) actuator forces at the sample.
@@ -383,12 +376,12 @@ class CBFFilter:
         u_ref = self._clip(u_obj if self._last_u is None else self._last_u, lo, hi)
         qp, headways = self.build_qp(data, u_obj, u_ref)
         solution = self._solve(qp)
-        if self._prediction is not None and np.max(np.abs(solution.u - u_ref)) > _RELINEARIZE:
+        if self.condition.relinearizes and np.max(np.abs(solution.u - u_ref)) > _RELINEARIZE:
             # The one-period map is affine in u only to first order: re-linearize once at the
             # answer, so that what remains is quadratic in the (small) change of the answer.
             qp, headways = self.build_qp(data, u_obj, solution.u, headways)
             solution = self._solve(qp)
-        self._last_u = solution.u if self._prediction is not None else None
+        self._last_u = solution.u if self.condition.relinearizes else None
         return self._finish(data, u_hat, solution, headways)
 
     def _finish(
@@ -415,20 +408,12 @@ class CBFFilter:
         and (h̃, V) at the state. Sampled: on MuJoCo's prediction with û held (exact, no
         linearization). Continuous: the rows at û clipped to the state's box, which gives the
         same forces at the sample."""
-        if self._prediction is None:
-            rows = self.rows(data)
-            u = self._clip(u_hat, lo, hi)
-            ok = all(float(r.L @ u) + r.a + self.alpha(r.h) >= 0.0 for r in rows)
-            if self.box.has_rows:
-                A, b = self.box.rows(data)
-                ok = ok and bool(np.all(A @ u >= b))
-            return ok, (np.array([r.h for r in rows]), np.array([r.V for r in rows]))
-        h, V = self._headways(data)
-        h_next, V_next = self._prediction.predict(data, self._clip(u_hat, *self._static_box()))
-        target = h - self.period * np.array([self.alpha(hk) for hk in h.tolist()])
-        margin = LINEARIZATION_MARGIN
-        ok = bool(np.all(h_next >= target + margin) and np.all(V_next >= margin))
-        return ok, (h, V)
+        u_box = self._clip(u_hat, lo, hi)
+        ok, headways = self.condition.passes(data, self._clip(u_hat, *self._static_box()), u_box)
+        if ok and self.box.has_rows:
+            A, b = self.box.rows(data)
+            ok = bool(np.all(A @ u_box >= b))
+        return ok, headways
 
     def _shielded(self, data: mujoco.MjData, u_hat: Array, result: FilterResult) -> FilterResult:
         """The QP's answer through the braking shield (``mjcbf.safety.shield``)."""
@@ -540,15 +525,6 @@ def _nominal_is_safe(qp: QP) -> bool:
     if qp.lo is None or qp.hi is None:
         return True
     return bool(np.all((qp.u_nominal >= qp.lo) & (qp.u_nominal <= qp.hi)))
-
-
-def _drop_slack_rows(L: Array, b: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
-    """The rows ``L u ≥ b`` that some u in the box [lo, hi] can miss; a row that holds at the box's
-    worst corner (min over the box of L u ≥ b) cannot be active, so dropping it leaves the
-    answer unchanged (the exact pair cutoff of the sampled-data condition)."""
-    worst = np.minimum(L * lo, L * hi).sum(axis=1)
-    keep = ~(worst >= b)
-    return L[keep], b[keep]
 
 
 def _constraints(
