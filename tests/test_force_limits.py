@@ -188,3 +188,41 @@ def test_force_limited_arm_with_the_shield_stays_out_under_an_adversary() -> Non
             mujoco.mj_step(MODEL, data)
             min_V = min(min_V, monitor.distance(data))
     assert min_V >= 0.0 and active > 20
+
+
+def test_rows_with_force_limited_actuators_match_finite_differences() -> None:
+    """dh̃/dt = L u + a for u in the state's box (servos pinned at a force limit included)
+    equals the central difference of h̃ along MuJoCo's own motion with that ctrl."""
+    cbf = CBFFilter(MODEL, [Geom("box")], robot=Subtree("link1"), time_headway=0.3, shield="off")
+    rng = np.random.default_rng(3)
+    checked = pinned = 0
+    for _ in range(80):
+        data = _data(tuple(rng.uniform(-1.9, 1.9, 2)), tuple(rng.uniform(-8, 8, 2)))
+        lo, hi = cbf.box.at(data)
+        u = rng.uniform(lo, hi)
+        A, b = cbf.box.rows(data)
+        if np.any(A @ u < b):
+            continue
+        pinned += cbf.box.pinned(data)[0].size > 0
+        rows = cbf.rows(data)
+        data.ctrl[:] = u
+        mujoco.mj_forward(MODEL, data)
+        dt, fd = 1e-5, []
+        for sign in (1.0, -1.0):
+            moved = mujoco.MjData(MODEL)
+            moved.qpos[:] = data.qpos
+            mujoco.mj_integratePos(
+                MODEL, moved.qpos, data.qvel + 0.5 * sign * dt * data.qacc, sign * dt
+            )
+            moved.qvel[:] = data.qvel + sign * dt * data.qacc
+            moved.mocap_pos[:], moved.mocap_quat[:] = data.mocap_pos, data.mocap_quat
+            mujoco.mj_kinematics(MODEL, moved)
+            mujoco.mj_comPos(MODEL, moved)
+            h, V = np.zeros(cbf.clearance.size), np.zeros(cbf.clearance.size)
+            cbf.clearance.headways(moved, cbf.tau_d, h, V, True)
+            fd.append(h)
+        rate = (fd[0] - fd[1]) / (2 * dt)
+        for k, row in enumerate(rows):
+            assert float(row.L @ u + row.a) == pytest.approx(rate[k], rel=2e-4, abs=2e-4)
+            checked += 1
+    assert checked > 20 and pinned >= 2  # some states with a servo pinned at its force limit
