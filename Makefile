@@ -57,6 +57,11 @@ bench: setup
 	  --out benchmarks/results/certified-1ms
 	$(PY) -m mjcbf.cli bench rl --algo ppo --timesteps 150000 --seeds 2 --workers 2 \
 	  --out benchmarks/results/rl
+	$(PY) -m mjcbf.cli bench violations --suite wholebody --env mjcbf/Arm7-v0 --robot link1 \
+	  --obstacle obstacle --episodes 1000 --duration 2 --force --out benchmarks/results/wholebody
+	$(PY) -m mjcbf.cli bench violations --suite wholebody --env mjcbf/Arm7-v0 --robot link1 \
+	  --obstacle obstacle --self-collision --joint-limits --episodes 1000 --duration 2 --force \
+	  --out benchmarks/results/wholebody-self-limits
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache
