@@ -86,6 +86,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fps", type=int, default=30, help="video frames per second")
     p.add_argument("--quality", action="store_true", help="render with shadows and MSAA")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--force", action="store_true", help="write into a non-empty --out (else refused)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -177,9 +180,20 @@ def _run(args: argparse.Namespace, filtered: bool) -> AnyRun:
 
 
 def _out(args: argparse.Namespace) -> Path:
+    """The output folder; a non-empty one is refused unless ``--force`` (nothing is lost), and
+    so is a path that is a file, before anything is simulated."""
     if args.out is not None:
-        return Path(args.out)
-    return Path("out") / (args.scenario if args.env is None else args.env.replace("/", "-"))
+        out = Path(args.out)
+    else:
+        out = Path("out") / (args.scenario if args.env is None else args.env.replace("/", "-"))
+    if out.exists() and not out.is_dir():
+        raise InvalidParameterError(f"--out {str(out)!r} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        raise InvalidParameterError(
+            f"--out {str(out)!r} is not empty; give --force to write into it (files of the same "
+            "names are replaced) or choose another folder"
+        )
+    return out
 
 
 def _media(args: argparse.Namespace, runs: list[AnyRun], out: Path) -> list[Path]:
@@ -258,7 +272,8 @@ def demo(args: argparse.Namespace) -> int:
 
     duration = [] if args.duration is None else ["--duration", str(args.duration)]
     jobs = [
-        ["compare", "--scenario", s, "--out", str(args.out / s), *duration] for s in DEMO_SCENARIOS
+        ["compare", "--scenario", s, "--out", str(args.out / s), "--force", *duration]
+        for s in DEMO_SCENARIOS
     ]
     context = multiprocessing.get_context("spawn")  # no GL or MuJoCo state crosses a fork
     with ProcessPoolExecutor(max_workers=len(jobs), mp_context=context) as pool:

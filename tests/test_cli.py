@@ -53,3 +53,25 @@ def test_demo_writes_both_scenarios_side_by_side(tmp_path: Path) -> None:
         for run in ("unfiltered", "filtered"):
             summary = json.loads((folder / run / "summary.json").read_text())
             assert summary["filter"] is (run == "filtered") and summary["steps"] == 400
+
+
+def test_a_non_empty_out_is_refused_before_anything_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    argv = ["simulate", "--scenario", "paper", "--duration", "0.05", "--out", str(out)]
+    argv += ["--no-video", "--no-plots", "--quiet"]
+    assert main(argv) == 0
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    capsys.readouterr()
+    assert main(argv) == 2  # nothing overwritten
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"mjcbf: error: --out {str(out)!r} is not empty; give --force to write into it (files of "
+        "the same names are replaced) or choose another folder"
+    )
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    assert main([*argv, "--force"]) == 0
+    (tmp_path / "file").write_text("x")
+    assert main([*argv[:5], "--out", str(tmp_path / "file"), "--no-video", "--quiet"]) == 2
+    assert (tmp_path / "file").read_text() == "x"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import mujoco
 import numpy as np
 import pytest
@@ -41,8 +43,8 @@ def test_filtered_action_satisfies_the_cbf_row(
     assert np.all(np.isfinite(result.u))
     if result.feasible:
         assert row.L @ result.u + row.a + row.h >= -1e-9  # α(h̃) = 1·h̃
-    else:  # only where ‖L‖ ≈ 0 (erratum 5): then no ctrl can change dh̃/dt
-        assert float(row.L @ row.L) <= 1e-12
+    else:  # only inside already (V < 0), or where ‖L‖ ≈ 0 (erratum 5): no ctrl changes dh̃/dt
+        assert row.V < 0.0 or float(row.L @ row.L) <= 1e-12
 
 
 def test_safe_nominal_is_returned_unchanged() -> None:
@@ -229,3 +231,27 @@ def test_the_result_does_not_alias_the_nominal_action() -> None:
     result = cbf.filter(data, u_hat)
     u_hat[:] = 7.0
     assert result.u is not u_hat and np.all(result.u != 7.0)
+
+
+def test_non_finite_states_and_alpha_values_never_pass_as_safe() -> None:
+    """Issue 12: a NaN in qvel gives a finite best effort with feasible=False (every path); an
+    α that returns NaN raises an error naming α; a point already inside is never feasible."""
+    variants: list[dict[str, Any]] = [
+        {"ctrl_bounds": None},  # the compiled one-row path
+        {"discretization": "sampled"},
+        {},  # one row, ctrl box
+    ]
+    for kwargs in variants:
+        cbf = CBFFilter(MODEL, [OBSTACLE], **kwargs)
+        data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([np.nan, 0.0]))
+        result = cbf.filter(data, np.array([0.5, -0.5]))
+        assert np.all(np.isfinite(result.u)) and not result.feasible, kwargs
+        assert result.status == "infeasible"
+    nan_alpha = CBFFilter(MODEL, [OBSTACLE], alpha=lambda h: float("nan"), ctrl_bounds=None)
+    data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([1.0, 0.0]))
+    with pytest.raises(InvalidParameterError, match=r"alpha returned nan for h̃ = "):
+        nan_alpha.filter(data, np.zeros(2))
+    inside = _at(MODEL, np.array([-np.pi / 2, 0.0]), np.zeros(2))  # the tip at the centre
+    for kwargs in variants[:2]:
+        result = CBFFilter(MODEL, [OBSTACLE], **kwargs).filter(inside, np.zeros(2))
+        assert result.V < 0.0 and not result.feasible and result.status == "infeasible"

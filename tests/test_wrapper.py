@@ -226,3 +226,27 @@ def test_a_pickled_wrapper_steps_exactly_like_the_original() -> None:
         np.testing.assert_array_equal(a[0], b[0])
         assert a[4]["cbf"]["h"] == b[4]["cbf"]["h"] and a[4]["cost"] == b[4]["cost"]
     assert copy.data is not env.data  # the wrapper's own reference to MjData
+
+
+def test_the_cost_never_hides_a_violation_the_env_reports() -> None:
+    """The filter guards the obstacle it was built with; an env that moves its own obstacle
+    (``randomize_obstacle``) still reports the violations of the new one, and the wrapper's
+    ``info["cost"]`` keeps them (the maximum of both; the env's own in ``env_cost``)."""
+    env = gym.make("mjcbf/TwoLinkArm-v0", randomize_obstacle=True)
+    wrapped = mjcbf.SafeActionWrapper(env, [OBSTACLE], discretization="continuous")
+    wrapped.reset(seed=1)
+    base = env.unwrapped
+    assert not np.allclose(base.obstacle_center, OBSTACLE.center)  # type: ignore[attr-defined]
+    q_in = None
+    for elbow in np.linspace(-np.pi, np.pi, 73):  # a pose with the tip inside the env's obstacle
+        for shoulder in np.linspace(-np.pi, np.pi, 73):
+            base.set_state(np.array([shoulder, elbow]), np.zeros(2))  # type: ignore[attr-defined]
+            if base.surface_distance() < -0.02:  # type: ignore[attr-defined]
+                q_in = np.array([shoulder, elbow])
+                break
+        if q_in is not None:
+            break
+    assert q_in is not None
+    base.set_state(q_in, np.zeros(2))  # type: ignore[attr-defined]
+    _, _, _, _, info = wrapped.step(np.zeros(2))
+    assert info["env_cost"] == 1.0 and info["cost"] == 1.0

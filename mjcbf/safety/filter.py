@@ -73,7 +73,8 @@ class FilterResult(NamedTuple):
         correction: ‖u − û‖ [ctrl units].
         feasible: True when u keeps the filter's guarantee for the coming control period: its
             rows hold within the ctrl box, or, with the braking shield, u leads to a certified
-            state (the rows alone may then be missed: ``slack`` > 0). False: the best effort.
+            state (the rows alone may then be missed: ``slack`` > 0). False: the best effort;
+            always False when the state is already inside (V < 0) or not finite.
         status: "nominal" (û already safe), "filtered" (u differs from û and is feasible), or
             "infeasible".
         slack: max over rows of b − L u ≥ 0: how far the rows are missed [m/s].
@@ -100,13 +101,33 @@ class FilterResult(NamedTuple):
 
 def _alpha_function(alpha: Alpha) -> Callable[[float], float]:
     if callable(alpha):
-        return alpha
+        return CheckedAlpha(alpha)
     gain = float(alpha)
     if not math.isfinite(gain) or gain <= 0.0:
         raise InvalidParameterError(
             f"alpha must be a gain > 0 [1/s] or an extended class-K callable, got {alpha!r}"
         )
     return LinearAlpha(gain)
+
+
+class CheckedAlpha:
+    """A user's α, called as given; a value that is not a finite number raises an error naming
+    α (so that no NaN ever reaches the QP)."""
+
+    def __init__(self, fn: Callable[[float], float]) -> None:
+        self.fn = fn
+
+    def __call__(self, h: float) -> float:
+        try:
+            value = float(self.fn(h))
+        except (TypeError, ValueError) as err:
+            raise InvalidParameterError(f"alpha must return a number, got an error: {err}") from err
+        if not math.isfinite(value):
+            raise InvalidParameterError(
+                f"alpha returned {value!r} for h̃ = {h!r}; α must be an extended class-K function "
+                "that returns finite numbers"
+            )
+        return value
 
 
 class LinearAlpha:
@@ -357,6 +378,8 @@ class CBFFilter:
             return self._filter_one_row(data, u_hat, self._gain)  # checks finiteness itself
         if not np.isfinite(u_hat).all():
             raise InvalidActionError(f"u_nominal must be {self.nu} finite numbers, got {u_hat!r}")
+        if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+            return self._unusable_state(u_hat)
         if self._rows_gain is not None:  # several rows, continuous, α linear: compiled rows
             return self._filter_rows(data, u_hat, self._rows_gain)
         lo, hi = self._box_at(data)
@@ -393,10 +416,30 @@ class CBFFilter:
     ) -> FilterResult:
         """The result (measured against û), the nearest barrier, then the shield if any."""
         h, V = headways
+        if V.min() < 0.0:  # already inside: the guarantee is already lost
+            solution = solution._replace(feasible=False)
         result = _result(u_hat, solution, float(np.min(h)), float(np.min(V)))
         self._nearest = int(np.argmin(V))
         result = result._replace(nearest=self.clearance.names[self._nearest])
         return result if self.shield is None else self._shielded(data, u_hat, result)
+
+    def _unusable_state(self, u_hat: Array) -> FilterResult:
+        """A state with NaN or inf in it: nothing can be certified; the best effort is û clipped
+        to the static bounds (finite), with ``feasible=False``."""
+        self._last_u = None
+        u = self._clip(u_hat, *self._static_box())
+        return FilterResult(
+            u=u.copy(),
+            active=bool(np.any(u != u_hat)),
+            h=math.nan,
+            V=math.nan,
+            correction=math.dist(u.tolist(), u_hat.tolist()),
+            feasible=False,
+            status="infeasible",
+            slack=math.inf,
+            solver="none",
+            nearest="",
+        )
 
     def _static_box(self) -> tuple[Array | None, Array | None]:
         return self.bounds if self.bounds is not None else (None, None)
@@ -443,7 +486,9 @@ class CBFFilter:
         )
         if code == 2:
             raise InvalidActionError(f"u_nominal must be {self.nu} finite numbers, got {u_hat!r}")
-        feasible = code == 0
+        if not (math.isfinite(correction) and math.isfinite(h)):  # a non-finite state
+            return self._unusable_state(u_hat)
+        feasible = code == 0 and V >= 0.0  # already inside: the guarantee is already lost
         active = correction > 0.0
         return FilterResult(
             u=u,
@@ -468,6 +513,8 @@ class CBFFilter:
         )
         lo, hi = self.bounds if self.bounds is not None else (None, None)
         solution = self._solve_rows(QP(u_nominal=u_hat, L=L, b=b, lo=lo, hi=hi), self._qp_solver)
+        if V.min() < 0.0:  # already inside: the guarantee is already lost
+            solution = solution._replace(feasible=False)
         result = _result(u_hat, solution, float(h.min()), float(V.min()))
         self._nearest = int(np.argmin(V))
         return result._replace(nearest=self.clearance.names[self._nearest])

@@ -116,7 +116,8 @@ class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any]):
             self.wrappers[i].start_step()
         obs, reward, terminated, truncated, infos = self.env.step(self.actions(nominal))
         for i in stepped:
-            infos = self._add_info(infos, self.wrappers[i].step_info(nominal[i]), int(i))
+            env_info = {"cost": infos["cost"][i]} if "cost" in infos else None
+            infos = self._add_info(infos, self.wrappers[i].step_info(nominal[i], env_info), int(i))
         ended = np.logical_or(terminated, truncated)
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
             self._resetting = ended

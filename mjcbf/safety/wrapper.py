@@ -33,7 +33,8 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
     the state after the step), ``nominal_action``; with the braking shield, ``info["shield"]`` holds
     its ``weight`` λ and whether the applied u is ``certified``; ``info["cost"]`` is 1.0 if V < 0
     after any physics step of this env step (V recomputed from qpos, Safety-Gymnasium's
-    convention), else 0.0.
+    convention), else 0.0, or the env's own cost if that is larger (it never hides a violation
+    the env reports; the env's own stays in ``info["env_cost"]``).
 
     Args:
         env: A Gymnasium env whose ``unwrapped`` has MuJoCo ``model`` and ``data``, Box actions.
@@ -169,8 +170,14 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         """Start measuring V for the env step about to be simulated (before ``env.step``)."""
         self._step_min_V = np.inf
 
-    def step_info(self, nominal_action: Array) -> dict[str, Any]:
-        """``{"cbf": ..., "cost": ...}`` of the env step just simulated (after ``env.step``)."""
+    def step_info(
+        self, nominal_action: Array, env_info: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
+        """``{"cbf": ..., "cost": ...}`` of the env step just simulated (after ``env.step``).
+
+        ``info["cost"]`` never hides a violation: it is the maximum of the wrapper's own
+        measurement and the env's own ``cost`` in ``env_info`` (the env's info of this step),
+        which stays under ``info["env_cost"]``."""
         if not self._watching:
             self._step_min_V = self.monitor.distance(self.data)
         result = self.last_result
@@ -188,7 +195,12 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             "witness": self.cbf.nearest_segment(self.data),
             "nominal_action": nominal_action,
         }
-        info: dict[str, Any] = {"cbf": cbf, "cost": 1.0 if self._step_min_V < 0.0 else 0.0}
+        cost = 1.0 if self._step_min_V < 0.0 else 0.0
+        info: dict[str, Any] = {"cbf": cbf, "cost": cost}
+        if env_info is not None and "cost" in env_info:
+            env_cost = float(env_info["cost"])
+            info["env_cost"] = env_cost
+            info["cost"] = max(cost, env_cost)
         if self.cbf.shield is not None:  # the shield's own report
             shield = result.shield
             info["shield"] = {
@@ -201,7 +213,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         nominal = self.check_action(action)
         self.start_step()
         obs, reward, terminated, truncated, info = self.env.step(self.filter_action(nominal))
-        return obs, reward, terminated, truncated, {**info, **self.step_info(nominal)}
+        return obs, reward, terminated, truncated, {**info, **self.step_info(nominal, info)}
 
 
 class _PhysicsStepWatcher:
