@@ -270,6 +270,8 @@ def demo(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise InvalidParameterError(f"--out {str(args.out)!r} is a file, not a folder")
     duration = [] if args.duration is None else ["--duration", str(args.duration)]
     jobs = [
         ["compare", "--scenario", s, "--out", str(args.out / s), "--force", *duration]

@@ -428,3 +428,20 @@ def test_info_names_the_nearest_pair_and_its_witness_points() -> None:
     )
     np.testing.assert_allclose(segment, ft, atol=1e-12)
     assert np.linalg.norm(segment[:3] - segment[3:]) == pytest.approx(abs(dist), abs=1e-9)
+
+
+def test_a_nan_obstacle_pose_is_unusable_not_a_crash() -> None:
+    """Review finding: a NaN mocap pose crashed mj_geomDistance; now the filter gives a finite
+    best effort with feasible=False, and the ground truth counts it as a violation."""
+    from mjcbf.safety.monitor import SafetyMonitor
+
+    data = _state(np.random.default_rng(5))
+    data.mocap_pos[0, 0] = np.nan
+    mujoco.mj_forward(MODEL, data)
+    for discretization in ("continuous", "sampled"):
+        cbf = CBFFilter(
+            MODEL, [Geom("o_box")], robot=ROBOT, ctrl_bounds=None, discretization=discretization
+        )
+        result = cbf.filter(data, np.ones(MODEL.nu))
+        assert np.all(np.isfinite(result.u)) and not result.feasible
+    assert SafetyMonitor(MODEL, [Geom("o_box")], robot=ROBOT).distance(data) == -np.inf

@@ -267,3 +267,16 @@ def test_certified_suite_writes_rows_with_the_documented_keys(tmp_path: Any) -> 
         assert shielded["filter_over_env_step"] > 0.0
         assert rows[(case, "none")]["intervention_rate"] is None
     assert "sampled-data + limits" in (out / "results.md").read_text()
+
+
+def test_the_shield_never_calls_a_state_inside_feasible() -> None:
+    """Review finding: barely inside and moving out, the shield certified the next state and
+    reported feasible=True; from inside an obstacle nothing is guaranteed."""
+    env = _arm()
+    wrapper = _wrap(env)
+    env.set_state(np.array([-math.pi / 2 + 0.0999, 0.0]), np.array([1.0, 0.0]))
+    wrapper.action(np.zeros(2))
+    result = wrapper.last_result
+    assert result is not None and result.V < 0.0
+    assert not result.feasible and result.status == "infeasible"
+    assert np.all(np.isfinite(result.u))

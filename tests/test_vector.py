@@ -193,3 +193,36 @@ def test_a_live_vector_wrapper_pickles_and_steps_like_the_original() -> None:
         a, b = vec.step(batch), copy.step(batch)
         np.testing.assert_array_equal(a[0], b[0])
         np.testing.assert_array_equal(a[4]["cost"], b[4]["cost"])
+
+
+def test_same_step_autoreset_keeps_the_env_cost_of_the_final_step() -> None:
+    """Under same-step autoreset an ended sub-env's info is its reset's; its own cost of the step
+    that ended it is in ``final_info``, and ``info["cost"]``/``["env_cost"]`` keep it."""
+    vec = gym.make_vec(
+        mjcbf.REACH_ENV_ID,
+        2,
+        vectorization_mode="sync",
+        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+    )
+    envs = mjcbf.VectorSafeActionWrapper(
+        vec, [mjcbf.Sphere((0.0, 2.0), 0.2)], discretization="continuous"
+    )
+    envs.reset(seed=0)
+    base = vec.unwrapped.envs[0].unwrapped  # type: ignore[attr-defined]
+    grid = np.linspace(-np.pi, np.pi, 73)
+    inside = next(
+        np.array([a, b])
+        for a in grid
+        for b in grid
+        if (base.set_state(np.array([a, b]), np.zeros(2)) or True)
+        and base.surface_distance() < -0.05
+    )
+    while True:
+        for sub in vec.unwrapped.envs:  # type: ignore[attr-defined]
+            sub.unwrapped.set_state(inside, np.zeros(2))  # keep both inside the env's obstacle
+        _, _, terminated, truncated, info = envs.step(np.zeros((2, 2)))
+        if np.any(terminated | truncated):
+            break
+    assert np.all(info["final_info"]["cost"] == 1.0)
+    np.testing.assert_array_equal(info["env_cost"], [1.0, 1.0])
+    np.testing.assert_array_equal(info["cost"], [1.0, 1.0])

@@ -378,7 +378,7 @@ class CBFFilter:
             return self._filter_one_row(data, u_hat, self._gain)  # checks finiteness itself
         if not np.isfinite(u_hat).all():
             raise InvalidActionError(f"u_nominal must be {self.nu} finite numbers, got {u_hat!r}")
-        if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+        if not self._finite_state(data):
             return self._unusable_state(u_hat)
         if self._rows_gain is not None:  # several rows, continuous, α linear: compiled rows
             return self._filter_rows(data, u_hat, self._rows_gain)
@@ -416,12 +416,21 @@ class CBFFilter:
     ) -> FilterResult:
         """The result (measured against û), the nearest barrier, then the shield if any."""
         h, V = headways
-        if V.min() < 0.0:  # already inside: the guarantee is already lost
+        if not (np.isfinite(solution.u).all() and np.isfinite(h).all() and np.isfinite(V).all()):
+            return self._unusable_state(u_hat)  # values beyond float range
+        if not V.min() >= 0.0:  # already inside: the guarantee is already lost
             solution = solution._replace(feasible=False)
         result = _result(u_hat, solution, float(np.min(h)), float(np.min(V)))
         self._nearest = int(np.argmin(V))
         result = result._replace(nearest=self.clearance.names[self._nearest])
         return result if self.shield is None else self._shielded(data, u_hat, result)
+
+    def _finite_state(self, data: mujoco.MjData) -> bool:
+        """qpos, qvel and the mocap poses (moved obstacles) hold finite numbers only."""
+        finite = bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
+        if finite and self.model.nmocap:
+            finite = bool(np.isfinite(data.mocap_pos).all() and np.isfinite(data.mocap_quat).all())
+        return finite
 
     def _unusable_state(self, u_hat: Array) -> FilterResult:
         """A state with NaN or inf in it: nothing can be certified; the best effort is û clipped
@@ -462,8 +471,11 @@ class CBFFilter:
         """The QP's answer through the braking shield (``mjcbf.safety.shield``)."""
         assert self.shield is not None
         shielded = self.shield.shield(data, result.u)
+        outside = result.V >= 0.0  # from inside an obstacle nothing is guaranteed
         if shielded.weight == 0.0:
             # certified: safe even where the h̃ rows were missed (then slack > 0)
+            if not outside:
+                return result._replace(feasible=False, status="infeasible", shield=shielded)
             status = result.status if result.feasible else "filtered"
             return result._replace(feasible=True, status=status, shield=shielded)
         correction = math.dist(shielded.u.tolist(), u_hat.tolist())
@@ -471,8 +483,8 @@ class CBFFilter:
             u=shielded.u,
             active=correction > 0.0,
             correction=correction,
-            feasible=shielded.certified,
-            status="filtered" if shielded.certified else "infeasible",
+            feasible=shielded.certified and outside,
+            status="filtered" if shielded.certified and outside else "infeasible",
             shield=shielded,
         )
 
@@ -512,8 +524,10 @@ class CBFFilter:
             p, dyn.jacs, data.qvel, dyn.sol, *self._compiled, self.tau_d, gain, L, b, h, V
         )
         lo, hi = self.bounds if self.bounds is not None else (None, None)
+        if not (np.isfinite(L).all() and np.isfinite(b).all()):
+            return self._unusable_state(u_hat)  # values beyond float range
         solution = self._solve_rows(QP(u_nominal=u_hat, L=L, b=b, lo=lo, hi=hi), self._qp_solver)
-        if V.min() < 0.0:  # already inside: the guarantee is already lost
+        if not V.min() >= 0.0:  # already inside: the guarantee is already lost
             solution = solution._replace(feasible=False)
         result = _result(u_hat, solution, float(h.min()), float(V.min()))
         self._nearest = int(np.argmin(V))

@@ -86,6 +86,8 @@ class SafetyMonitor:
         """min V [m] at the current qpos (negative: inside an obstacle, or in collision)."""
         m = self.model
         mujoco.mj_kinematics(m, data)
+        if not np.isfinite(data.geom_xpos).all():  # a NaN pose: no distance can be measured
+            return -np.inf
         worst = np.inf
         if self.robot is None:
             p = np.asarray(data.site_xpos[self.id] if self.kind == "site" else data.xpos[self.id])
@@ -113,4 +115,4 @@ class SafetyMonitor:
                 q = float(data.qpos[m.jnt_qposadr[j]])
                 lo, hi = m.jnt_range[j]
                 worst = min(worst, q - lo, hi - q)
-        return float(worst)
+        return float(worst) if worst == worst else -np.inf  # NaN: unmeasurable, not safe

@@ -115,16 +115,25 @@ class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any]):
         for i in stepped:
             self.wrappers[i].start_step()
         obs, reward, terminated, truncated, infos = self.env.step(self.actions(nominal))
-        for i in stepped:
-            env_info = {"cost": infos["cost"][i]} if "cost" in infos else None
-            infos = self._add_info(infos, self.wrappers[i].step_info(nominal[i], env_info), int(i))
         ended = np.logical_or(terminated, truncated)
+        for i in stepped:
+            env_info = self._env_cost(infos, int(i), bool(ended[i]))
+            infos = self._add_info(infos, self.wrappers[i].step_info(nominal[i], env_info), int(i))
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
             self._resetting = ended
         elif self.autoreset_mode == AutoresetMode.SAME_STEP:
             for i in np.flatnonzero(ended):
                 self.wrappers[i].cbf.reset()
         return obs, reward, terminated, truncated, infos
+
+    def _env_cost(self, infos: dict[str, Any], i: int, ended: bool) -> dict[str, Any] | None:
+        """Sub-env i's own ``cost`` of this step (under same-step autoreset, an ended sub-env's
+        is in ``final_info``: ``infos`` holds its reset's), or None where it reports none."""
+        if ended and self.autoreset_mode == AutoresetMode.SAME_STEP:
+            infos = infos.get("final_info", {})
+        if "cost" not in infos or not infos.get("_cost", np.ones(self.num_envs, bool))[i]:
+            return None
+        return {"cost": infos["cost"][i]}
 
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
