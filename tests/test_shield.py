@@ -280,3 +280,21 @@ def test_the_shield_never_calls_a_state_inside_feasible() -> None:
     assert result is not None and result.V < 0.0
     assert not result.feasible and result.status == "infeasible"
     assert np.all(np.isfinite(result.u))
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_an_unstable_simulation_is_never_certified() -> None:
+    """Issue 12: at q̇ = 1e6 rad/s MuJoCo resets the scratch data to qpos0, which looks safe;
+    the shield and the sampled-data prediction notice its warning and fail closed."""
+    env = _arm()
+    wrapper = _wrap(env)
+    env.set_state(np.array([0.5, 0.3]), np.array([1e6, 0.0]))
+    certificate = wrapper.certify()
+    assert not certificate.certified and certificate.reason in ("unstable", "violation")
+    wrapper.action(np.zeros(2))
+    result = wrapper.last_result
+    assert result is not None and not result.feasible and np.all(np.isfinite(result.u))
+    sampled = SafeActionWrapper(env, OBSTACLE, shield="off")
+    env.set_state(np.array([0.5, 0.3]), np.array([1e6, 0.0]))
+    sampled.action(np.zeros(2))
+    assert sampled.last_result is not None and not sampled.last_result.feasible

@@ -127,7 +127,9 @@ class SampledCondition:
         h, V = self.headways(data) if headways is None else headways
         pred = self.prediction.linearize(data, u_ref, hi)
         L = np.vstack([pred.dh_du, pred.dV_du])
-        b = np.concatenate([self._targets(h) - pred.h, -pred.V]) + LINEARIZATION_MARGIN + L @ u_ref
+        with np.errstate(invalid="ignore"):  # an unstable prediction (−inf): the filter refuses it
+            b = np.concatenate([self._targets(h) - pred.h, -pred.V])
+            b = b + LINEARIZATION_MARGIN + L @ u_ref
         m = h.size
         L_V, b_V = L[m:], b[m:]
         if self.prune and lo is not None and hi is not None:

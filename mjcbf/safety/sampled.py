@@ -35,6 +35,19 @@ FD_STEP = 1e-6  # finite-difference step in ctrl, relative to the ctrl range (or
 LINEARIZATION_MARGIN = 1e-9
 
 
+_BAD = (
+    int(mujoco.mjtWarning.mjWARN_BADQPOS),
+    int(mujoco.mjtWarning.mjWARN_BADQVEL),
+    int(mujoco.mjtWarning.mjWARN_BADQACC),
+)
+
+
+def instabilities(data: mujoco.MjData) -> int:
+    """How often MuJoCo has found NaN, inf or huge values in qpos, qvel or qacc of ``data`` (and
+    reset it to qpos0): a simulation through one of these proves nothing."""
+    return sum(int(data.warning[i].number) for i in _BAD)
+
+
 class Prediction(NamedTuple):
     """The next control period, affine in u around ``u_ref``.
 
@@ -79,6 +92,7 @@ class OnePeriodPrediction:
         m, s, clearance = self.model, self._scratch, self.clearance
         mujoco.mj_setState(m, s, self._state, self._spec)
         s.ctrl[:] = u
+        unstable = instabilities(s)
         n_obs = clearance.size
         h, V = np.zeros(n_obs), np.zeros(self.n_steps * n_obs)
         last = self.n_steps - 1
@@ -89,6 +103,8 @@ class OnePeriodPrediction:
                 mujoco.mj_comPos(m, s)
             out = V[j * n_obs : (j + 1) * n_obs]
             clearance.headways(s, self.tau_d, h, out, j == last)
+        if instabilities(s) > unstable:  # MuJoCo reset the unstable scratch data: fail closed
+            h[:], V[:] = -np.inf, -np.inf
         return h, V
 
     def predict(self, data: mujoco.MjData, u: Array) -> tuple[Array, Array]:

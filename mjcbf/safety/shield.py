@@ -47,6 +47,7 @@ from numpy.typing import NDArray
 from mjcbf.safety.bounds import CtrlBox
 from mjcbf.safety.dynamics import AffineDynamics
 from mjcbf.safety.geometry import Clearance
+from mjcbf.safety.sampled import instabilities
 from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
@@ -64,8 +65,8 @@ class Certificate(NamedTuple):
         certified: True when the rollout reached rest safely (see the module docstring).
         min_V: min over the rollout's physics steps of V [m].
         stop_time: Time the rollout took to settle, or how far it got [s].
-        reason: "rest" when certified, else "violation", "horizon" or "hold" (at rest but the
-            holding ctrl saturates).
+        reason: "rest" when certified, else "violation", "horizon", "hold" (at rest but the
+            holding ctrl saturates) or "unstable" (MuJoCo found NaN or huge values on the way).
     """
 
     certified: bool
@@ -156,8 +157,17 @@ class BrakingShield:
         """The braking rollout from a saved integration state (a new hold starts there), on the
         scratch data."""
         m, s = self.model, self._scratch
+        unstable = instabilities(s)
         mujoco.mj_setState(m, s, state, self._spec)
         mujoco.mj_forward(m, s)
+        certificate = self._braking_rollout(s)
+        if instabilities(s) > unstable:  # MuJoCo reset the unstable scratch data: proves nothing
+            return Certificate(False, certificate.min_V, certificate.stop_time, "unstable")
+        return certificate
+
+    def _braking_rollout(self, s: mujoco.MjData) -> Certificate:
+        """The braking plan from the state of the scratch data ``s`` (see ``_rollout_from``)."""
+        m = self.model
         min_V = self.clearance.min_distance(s)
         if min_V < MARGIN:
             return Certificate(False, min_V, 0.0, "violation")
@@ -204,9 +214,11 @@ class BrakingShield:
         m, s = self.model, self._scratch
         mujoco.mj_setState(m, s, self._start, self._spec)
         s.ctrl[:] = u
+        unstable = instabilities(s)
         safe = True
         for _ in range(self.n_steps):
             safe = self._physics_step() >= MARGIN and safe
+        safe = safe and instabilities(s) == unstable
         mujoco.mj_getState(m, s, self._next, self._spec)
         return safe
 
