@@ -298,3 +298,20 @@ def test_an_unstable_simulation_is_never_certified() -> None:
     env.set_state(np.array([0.5, 0.3]), np.array([1e6, 0.0]))
     sampled.action(np.zeros(2))
     assert sampled.last_result is not None and not sampled.last_result.feasible
+
+
+def test_a_changed_timestep_is_refused_with_the_fix() -> None:
+    """Issue 12: the sampled condition's period and the shield's rates were computed from the
+    timestep at construction; a later change raises instead of silently predicting wrongly."""
+    env = _arm()
+    cbf = CBFFilter(env.model, OBSTACLE, discretization="sampled")
+    mujoco.mj_forward(env.model, env.data)
+    assert cbf.filter(env.data, np.zeros(2)).feasible
+    env.model.opt.timestep = 0.002
+    with pytest.raises(InvalidParameterError) as err:
+        cbf.filter(env.data, np.zeros(2))
+    assert str(err.value) == (
+        "model.opt.timestep is 0.002 s, but the filter was built for 0.001 s: its control period "
+        "and the braking shield's rates depend on it; build a new filter after changing the "
+        "timestep"
+    )

@@ -231,7 +231,8 @@ class CBFFilter:
                 "shield='on' needs discretization='sampled' (the shield simulates the held "
                 f"action over the control period), got discretization={discretization!r}"
             )
-        self.period = float(model.opt.timestep) * int(period_steps)  # T [s]
+        self._timestep = float(model.opt.timestep)  # [s] the sampled condition's and shield's
+        self.period = self._timestep * int(period_steps)  # T [s]
         use_shield = discretization == "sampled" and (
             shield == "on" or (shield == "auto" and self.box.bounded)
         )
@@ -382,6 +383,12 @@ class CBFFilter:
             return self._unusable_state(u_hat)
         if self._rows_gain is not None:  # several rows, continuous, α linear: compiled rows
             return self._filter_rows(data, u_hat, self._rows_gain)
+        if self.condition.relinearizes and float(self.model.opt.timestep) != self._timestep:
+            raise InvalidParameterError(
+                f"model.opt.timestep is {float(self.model.opt.timestep)!r} s, but the filter was "
+                f"built for {self._timestep!r} s: its control period and the braking shield's "
+                "rates depend on it; build a new filter after changing the timestep"
+            )
         lo, hi = self._box_at(data)
         if (
             self.box.moves
