@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import warnings
+from typing import Any
 from collections.abc import Callable
 
 import mjcbf  # noqa: F401
@@ -55,6 +56,41 @@ def arm_params(request: pytest.FixtureRequest) -> ArmParameters:
 @pytest.fixture
 def chain_model() -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(CHAIN_XML)
+
+
+@pytest.fixture
+def closed_loop() -> Callable[..., tuple[float, int]]:
+    """``closed_loop(cbf, data, nominal, monitor, steps, n_sub, feasible=True, check=None)``:
+    ``steps`` control periods of ``u = cbf.filter(data, nominal(k))`` held for ``n_sub`` physics
+    steps, u finite (and feasible) at every call, ``check(result)`` if given; returns (min over
+    every physics step of the monitor's V, the number of calls where the filter acted)."""
+
+    def run(
+        cbf: Any,
+        data: mujoco.MjData,
+        nominal: Callable[[int], np.ndarray],
+        monitor: Any,
+        steps: int,
+        n_sub: int,
+        feasible: bool = True,
+        check: Callable[[Any], None] | None = None,
+    ) -> tuple[float, int]:
+        model, min_V, active = cbf.model, np.inf, 0
+        for k in range(steps):
+            mujoco.mj_forward(model, data)
+            result = cbf.filter(data, nominal(k))
+            assert np.all(np.isfinite(result.u))
+            assert result.feasible or not feasible
+            if check is not None:
+                check(result)
+            active += result.active
+            data.ctrl[:] = result.u
+            for _ in range(n_sub):
+                mujoco.mj_step(model, data)
+                min_V = min(min_V, monitor.distance(data))
+        return min_V, active
+
+    return run
 
 
 @pytest.fixture

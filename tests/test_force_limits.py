@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import mujoco
 import numpy as np
 import pytest
@@ -157,7 +159,9 @@ def test_the_filter_passes_a_safe_nominal_and_answers_inside_the_force_box(
     assert passed > 0 and answered > 0
 
 
-def test_force_limited_arm_with_the_shield_stays_out_under_an_adversary() -> None:
+def test_force_limited_arm_with_the_shield_stays_out_under_an_adversary(
+    closed_loop: Callable[..., tuple[float, int]],
+) -> None:
     """Position targets pushed through the box, the shield on (ctrl is bounded): V over every pair,
     recomputed after every physics step, stays ≥ 0 and the filter stays feasible."""
     from mjcbf.safety.monitor import SafetyMonitor
@@ -176,17 +180,8 @@ def test_force_limited_arm_with_the_shield_stays_out_under_an_adversary() -> Non
     data = _data((-0.6, 0.0), (0.0, 0.0))
     data.ctrl[:2] = data.qpos
     assert cbf.certify(data).certified
-    min_V, active = np.inf, 0
-    for k in range(150):
-        mujoco.mj_forward(MODEL, data)
-        target = np.array([0.9, 0.2, 3.0]) if k < 75 else np.array([-1.8, 0.0, -3.0])
-        result = cbf.filter(data, target)
-        assert result.feasible and np.all(np.isfinite(result.u))
-        active += result.active
-        data.ctrl[:] = result.u
-        for _ in range(5):
-            mujoco.mj_step(MODEL, data)
-            min_V = min(min_V, monitor.distance(data))
+    targets = (np.array([0.9, 0.2, 3.0]), np.array([-1.8, 0.0, -3.0]))
+    min_V, active = closed_loop(cbf, data, lambda k: targets[k >= 75], monitor, 150, 5)
     assert min_V >= 0.0 and active > 20
 
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import mujoco
 import numpy as np
 import pytest
@@ -168,7 +171,9 @@ def test_mocap_obstacle_is_followed_without_rebuild() -> None:
     assert after == pytest.approx(truth, abs=1e-12)
 
 
-def test_whole_body_filter_keeps_every_geom_out_under_an_adversary() -> None:
+def test_whole_body_filter_keeps_every_geom_out_under_an_adversary(
+    closed_loop: Callable[..., tuple[float, int]],
+) -> None:
     """The sampled-data condition with the whole subtree: the arm pushed into a box by full
     torque; V over every robot–obstacle pair, recomputed after every physics step, stays ≥ 0."""
     from mjcbf.safety.monitor import SafetyMonitor
@@ -191,21 +196,20 @@ def test_whole_body_filter_keeps_every_geom_out_under_an_adversary() -> None:
     assert monitor.distance(data) > 0.05
     box = data.geom_xpos[MODEL.geom("o_box").id].copy()
     jac = np.zeros((3, MODEL.nv))
-    min_V, active = np.inf, 0
-    for _ in range(150):
-        mujoco.mj_forward(MODEL, data)
-        mujoco.mj_jacSite(MODEL, data, jac, None, MODEL.site("tip").id)
-        push = jac[:, :3].T @ (box - data.site_xpos[MODEL.site("tip").id])
-        u_hat = 3.0 * push / max(float(np.max(np.abs(push))), 1e-9)
-        result = cbf.filter(data, u_hat)
-        assert np.all(np.isfinite(result.u))
-        pair = result.nearest.split("|")  # the per-pair diagnostic: the nearest pair's names
+    tip = MODEL.site("tip").id
+
+    def push(k: int) -> np.ndarray:  # full torque that drives the tip at the box
+        mujoco.mj_jacSite(MODEL, data, jac, None, tip)
+        g = jac[:, :3].T @ (box - data.site_xpos[tip])
+        return np.asarray(3.0 * g / max(float(np.max(np.abs(g))), 1e-9))
+
+    def nearest_is_a_pair(result: Any) -> None:  # the per-pair diagnostic: the pair's names
+        pair = result.nearest.split("|")
         assert pair[0] in ("g1", "g2", "g3") and pair[1] in ("o_box", "o_slider")
-        active += result.active
-        data.ctrl[:] = result.u
-        for _ in range(5):
-            mujoco.mj_step(MODEL, data)
-            min_V = min(min_V, monitor.distance(data))
+
+    min_V, active = closed_loop(
+        cbf, data, push, monitor, 150, 5, feasible=False, check=nearest_is_a_pair
+    )
     assert active > 20 and min_V >= 0.0
 
 

@@ -4,6 +4,8 @@ torque limits from certified states, on our arm at 20 ms and on Reacher-v5."""
 # ruff: noqa: I001
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import math
 from typing import Any
 
@@ -208,7 +210,9 @@ LIMITED_CHAIN_XML = CHAIN_XML.replace(
 
 
 @pytest.mark.parametrize("point", ["tip", "c"])
-def test_a_3_link_spatial_chain_stays_out_of_a_3d_sphere(point: str) -> None:
+def test_a_3_link_spatial_chain_stays_out_of_a_3d_sphere(
+    point: str, closed_loop: Callable[..., tuple[float, int]]
+) -> None:
     """Any arm: 3 joints, damping, armature, a joint limit, gravity, a position actuator, ctrl
     bounds, 10 ms control at 1 ms RK4; a 3-D sphere; the point as a site or a body. An adversary
     pushes the point at the sphere's centre at full ctrl for 2 s: V ≥ 0 at every physics step."""
@@ -231,19 +235,13 @@ def test_a_3_link_spatial_chain_stays_out_of_a_3d_sphere(point: str) -> None:
     assert cbf.certify(data).certified
     dyn = cbf.dynamics
     assert isinstance(dyn, PointDynamics)
-    min_V, active = np.inf, 0
-    for _ in range(200):
-        mujoco.mj_forward(model, data)
+
+    def adversary(k: int) -> np.ndarray:  # full ctrl that drives the point at the centre
         n = np.asarray(sphere.center) - dyn.position(data)
         g = dyn.actuators.B(data).T @ (dyn.jacobian(data).T @ n)
-        u_hat = np.clip(g / np.max(np.abs(g)) * np.array([1.0, 1.0, 2.0]), -2.0, 2.0)
-        result = cbf.filter(data, u_hat)
-        assert result.feasible and np.all(np.isfinite(result.u))
-        active += result.active
-        data.ctrl[:] = result.u
-        for _ in range(10):
-            mujoco.mj_step(model, data)
-            min_V = min(min_V, monitor.distance(data))
+        return np.asarray(np.clip(g / np.max(np.abs(g)) * np.array([1.0, 1.0, 2.0]), -2.0, 2.0))
+
+    min_V, active = closed_loop(cbf, data, adversary, monitor, 200, 10)
     assert min_V >= 0.0
     assert min_V < 0.1 and active > 50  # the adversary pushed it close; the filter held it
 

@@ -334,6 +334,8 @@ class CBFFilter:
         u_nominal: Array,
         u_ref: Array | None = None,
         headways: tuple[Array, Array] | None = None,
+        *,
+        box: tuple[Array | None, Array | None] | None = None,
     ) -> tuple[QP, tuple[Array, Array]]:
         """Eq. 15 at the current state, as values (nothing is solved); also (h̃, V) at the state.
 
@@ -341,9 +343,10 @@ class CBFFilter:
         V rows of every physics step of the period (see ``mjcbf.safety.sampled``), all linearized
         at ``u_ref`` (default: û clipped to the box). Rows of the joints' ``actuatorfrcrange``
         follow the first block (``mjcbf.safety.bounds``). ``headways``: (h̃, V) at this state
-        when already computed (they do not depend on u).
+        when already computed (they do not depend on u); ``box``: the ctrl box at this state,
+        likewise.
         """
-        lo, hi = self._box_at(data)
+        lo, hi = self._box_at(data) if box is None else box
         u_ref = self._clip(u_nominal, lo, hi) if u_ref is None else u_ref
         rows = self.condition.rows(data, u_ref, lo, hi, headways)
         L, b = self._with_coupling(data, rows.L, rows.b)
@@ -390,26 +393,25 @@ class CBFFilter:
                 "rates depend on it; build a new filter after changing the timestep"
             )
         lo, hi = self._box_at(data)
-        if (
-            self.box.moves
-        ):  # force limits: û passes unchanged when its own (clamped) forces are safe
-            passes, headways = self._nominal_passes(data, u_hat, lo, hi)
+        known: tuple[Array, Array] | None = None  # (h̃, V) at the state, once computed
+        if self.box.moves:  # force limits: û passes unchanged when its own forces are safe
+            passes, known = self._nominal_passes(data, u_hat, lo, hi)
             if passes:
                 u = self._clip(u_hat, *self._static_box())
                 self._last_u = u if self.condition.relinearizes else None
-                return self._finish(data, u_hat, Solution(u, True, 0.0, "nominal"), headways)
+                return self._finish(data, u_hat, Solution(u, True, 0.0, "nominal"), known)
         # With force limits, the QP stays closest to û clipped to the state's box: the ctrl that
         # gives û's (clamped) actuator forces at the sample.
         u_obj = self._clip(u_hat, lo, hi) if self.box.moves else u_hat
         # Sampled-data rows are linearized where the answer is expected: at the previous answer
         # (the filter's answer moves little between control periods), else at û clipped.
         u_ref = self._clip(u_obj if self._last_u is None else self._last_u, lo, hi)
-        qp, headways = self.build_qp(data, u_obj, u_ref)
+        qp, headways = self.build_qp(data, u_obj, u_ref, known, box=(lo, hi))
         solution = self._solve(qp)
         if self.condition.relinearizes and np.max(np.abs(solution.u - u_ref)) > _RELINEARIZE:
             # The one-period map is affine in u only to first order: re-linearize once at the
             # answer, so that what remains is quadratic in the (small) change of the answer.
-            qp, headways = self.build_qp(data, u_obj, solution.u, headways)
+            qp, headways = self.build_qp(data, u_obj, solution.u, headways, box=(lo, hi))
             solution = self._solve(qp)
         self._last_u = solution.u if self.condition.relinearizes else None
         return self._finish(data, u_hat, solution, headways)
