@@ -37,7 +37,7 @@ $(GL_STAMP): | $(PY)
 setup: $(STAMP) $(GL_STAMP)
 
 demo: setup
-	$(PY) -m mjcbf.cli demo --out out
+	$(PY) -m mjcbf.cli demo --out out --force
 
 lint: setup
 	$(VENV)/bin/ruff check mjcbf tests benchmarks
@@ -47,16 +47,18 @@ lint: setup
 test: setup lint
 	$(PY) -m pytest
 
+# Rewrites the committed results, each folder named (without --out a bench writes a fresh
+# out/bench/<name>-<time> and refuses a non-empty --out unless --force).
 bench: EXTRAS = dev,ray,rl,peers
 bench: setup
-	$(PY) -m mjcbf.cli bench speed --out benchmarks/results/speed
-	$(PY) -m mjcbf.cli bench violations --out benchmarks/results/violations
+	$(PY) -m mjcbf.cli bench speed --force --out benchmarks/results/speed
+	$(PY) -m mjcbf.cli bench violations --force --out benchmarks/results/violations
 	$(PY) -m mjcbf.cli bench violations --suite certified --envs reacher arm --periods 5 10 20 \
-	  --out benchmarks/results/certified
+	  --force --out benchmarks/results/certified
 	$(PY) -m mjcbf.cli bench violations --suite certified --envs arm --periods 1 \
-	  --out benchmarks/results/certified-1ms
+	  --force --out benchmarks/results/certified-1ms
 	$(PY) -m mjcbf.cli bench rl --algo ppo --timesteps 150000 --seeds 2 --workers 2 \
-	  --out benchmarks/results/rl
+	  --force --out benchmarks/results/rl
 	$(PY) -m mjcbf.cli bench violations --suite wholebody --env mjcbf/Arm7-v0 --robot link1 \
 	  --obstacle obstacle --episodes 1000 --duration 2 --force --out benchmarks/results/wholebody
 	$(PY) -m mjcbf.cli bench violations --suite wholebody --env mjcbf/Arm7-v0 --robot link1 \

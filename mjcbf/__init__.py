@@ -12,8 +12,11 @@ import mjcbf.viz.gl  # noqa: F401
 from gymnasium.envs.registration import register, registry
 
 from mjcbf.errors import (
+    ConcurrentUseError,
+    FrozenAttributeError,
     InvalidActionError,
     InvalidParameterError,
+    InvalidTypeError,
     MjcbfError,
     RenderingUnavailableError,
     UnknownNameError,
@@ -65,11 +68,14 @@ __all__ = [
     "ENV_ID",
     "REACH_ENV_ID",
     "CBFFilter",
+    "ConcurrentUseError",
     "FilterResult",
+    "FrozenAttributeError",
     "Geom",
     "HalfSpace",
     "InvalidActionError",
     "InvalidParameterError",
+    "InvalidTypeError",
     "MjcbfError",
     "PDController",
     "RenderingUnavailableError",

@@ -7,9 +7,10 @@ import importlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
 from mjcbf.bench import BENCHMARKS
+from mjcbf.bench.options import check_out, nonnegative_int, positive_float
 from mjcbf.envs.scenarios import SCENARIOS
 from mjcbf.errors import InvalidParameterError, MjcbfError
 
@@ -17,13 +18,17 @@ if TYPE_CHECKING:
     from mjcbf.simulate import AnyRun, EnvConfig, RunConfig
 
 POLICIES = ("adversarial", "random")  # mjcbf.simulate.POLICIES (not imported: it loads mujoco)
+DEMO_SCENARIOS = ("paper", "paper-vertical")
+"""The scenarios of ``mjcbf demo``, each compared into ``OUT/<scenario>``."""
 
 
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0.0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line on stderr, ``mjcbf: error: ...``
+    with exit status 2, like the errors the commands raise (``--help`` shows the usage)."""
+
+    def error(self, message: str) -> NoReturn:
+        """Print ``message`` as one line naming the command's ``--help``, and exit 2."""
+        self.exit(2, f"mjcbf: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 ENV_ONLY = ("robot", "point", "obstacle", "policy", "seed")
@@ -57,14 +62,21 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
         help="--env: the nominal policy (default adversarial: position targets or torques that "
         "drive the robot into the first obstacle; random: uniform actions held 0.1 s)",
     )
-    what.add_argument("--seed", type=int, default=None, help="--env: reset and policy seed (0)")
+    what.add_argument(
+        "--seed", type=nonnegative_int, default=None, help="--env: reset and policy seed (0)"
+    )
     p.add_argument("--out", type=Path, default=None, help="output folder (default out/<name>)")
-    p.add_argument("--duration", type=_positive_float, default=None, help="simulated time [s]")
     p.add_argument(
-        "--time-headway", type=_positive_float, default=None, help="τ_d [s] (1.8; --env: 0.2)"
+        "--duration",
+        type=positive_float,
+        default=None,
+        help="simulated time [s], at least one control period (the paper: 60; --env: its episode)",
     )
     p.add_argument(
-        "--alpha", type=_positive_float, default=None, help="γ of α(h̃) = γ h̃ [1/s] (1; --env: 10)"
+        "--time-headway", type=positive_float, default=None, help="τ_d [s] (1.8; --env: 0.2)"
+    )
+    p.add_argument(
+        "--alpha", type=positive_float, default=None, help="γ of α(h̃) = γ h̃ [1/s] (1; --env: 10)"
     )
     p.add_argument(
         "--discretization",
@@ -81,9 +93,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-video", action="store_true", help="do not render video.mp4")
     p.add_argument("--no-plots", action="store_true", help="do not draw figures/*.png")
-    p.add_argument("--width", type=int, default=640, help="video width [px] (even)")
-    p.add_argument("--height", type=int, default=480, help="video height [px] (even)")
-    p.add_argument("--fps", type=int, default=30, help="video frames per second")
+    p.add_argument("--width", type=int, default=640, help="video width [px] (even, 16-4096)")
+    p.add_argument("--height", type=int, default=480, help="video height [px] (even, 16-4096)")
+    p.add_argument("--fps", type=int, default=30, help="video frames per second (>= 1)")
     p.add_argument("--quality", action="store_true", help="render with shadows and MSAA")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument(
@@ -92,9 +104,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="mjcbf", description="Time-headway CBF safety filter for MuJoCo robots."
-    )
+    parser = Parser(prog="mjcbf", description="Time-headway CBF safety filter for MuJoCo robots.")
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser(
         "simulate", help="run a paper scenario or an env with (default) or without the CBF"
@@ -112,9 +122,24 @@ def build_parser() -> argparse.ArgumentParser:
         summary = (module.__doc__ or name).splitlines()[0]
         module.add_arguments(bench_sub.add_parser(name, help=summary))
     demo = sub.add_parser("demo", help="compare both paper scenarios into --out (make demo)")
-    demo.add_argument("--out", type=Path, default=Path("out"))
-    demo.add_argument("--quiet", action="store_true")
-    demo.add_argument("--duration", type=_positive_float, default=None, help="simulated time [s]")
+    demo.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out"),
+        help=f"writes {' and '.join(f'OUT/{s}' for s in DEMO_SCENARIOS)} (default out)",
+    )
+    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    demo.add_argument(
+        "--duration",
+        type=positive_float,
+        default=None,
+        help="simulated time [s], at least one control period (1 ms; default 60)",
+    )
+    demo.add_argument(
+        "--force",
+        action="store_true",
+        help="write into non-empty OUT/<scenario> folders (else refused)",
+    )
     return parser
 
 
@@ -180,20 +205,34 @@ def _run(args: argparse.Namespace, filtered: bool) -> AnyRun:
 
 
 def _out(args: argparse.Namespace) -> Path:
-    """The output folder; a non-empty one is refused unless ``--force`` (nothing is lost), and
-    so is a path that is a file, before anything is simulated."""
+    """The output folder (default ``out/<scenario or env>``), checked by
+    :func:`mjcbf.bench.options.check_out` before anything is simulated: a file, a non-empty
+    folder without ``--force`` or one that cannot be made is refused (nothing is lost)."""
     if args.out is not None:
         out = Path(args.out)
     else:
         out = Path("out") / (args.scenario if args.env is None else args.env.replace("/", "-"))
-    if out.exists() and not out.is_dir():
-        raise InvalidParameterError(f"--out {str(out)!r} is a file, not a folder")
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        raise InvalidParameterError(
-            f"--out {str(out)!r} is not empty; give --force to write into it (files of the same "
-            "names are replaced) or choose another folder"
-        )
-    return out
+    return check_out(out, args.force)
+
+
+def _check_video(args: argparse.Namespace) -> None:
+    """``--width``, ``--height`` and ``--fps`` as the video checks them, before anything is
+    simulated (the options are the arguments of :func:`mjcbf.viz.video.write_video` of the same
+    names, so its messages name the option with ``--`` put in front)."""
+    from mjcbf.viz import video
+
+    try:
+        video.check_frame_size(args.width, args.height)
+        video.check_fps(args.fps)
+    except InvalidParameterError as err:
+        raise InvalidParameterError(f"--{err}") from None
+
+
+def _check(args: argparse.Namespace) -> Path:
+    """Every check of ``simulate`` and ``compare`` that needs no simulation; the output folder."""
+    _check_mode(args)
+    _check_video(args)
+    return _out(args)
 
 
 def _media(args: argparse.Namespace, runs: list[AnyRun], out: Path) -> list[Path]:
@@ -220,8 +259,7 @@ def _media(args: argparse.Namespace, runs: list[AnyRun], out: Path) -> list[Path
 def simulate(args: argparse.Namespace) -> int:
     from mjcbf.simulate import save_run
 
-    _check_mode(args)
-    out = _out(args)
+    out = _check(args)
     run = _run(args, not args.no_filter)
     save_run(run, out)
     files = _media(args, [run], out)
@@ -244,8 +282,7 @@ def _report(runs: list[AnyRun], paths: list[Path]) -> None:
 def compare(args: argparse.Namespace) -> int:
     from mjcbf.simulate import save_run
 
-    _check_mode(args)
-    out = _out(args)
+    out = _check(args)
     filtered = _run(args, True)  # first: it refuses a bad filter configuration at once
     runs = [_run(args, False), filtered]  # both before anything is written
     for run, name in zip(runs, ("unfiltered", "filtered"), strict=True):
@@ -255,28 +292,28 @@ def compare(args: argparse.Namespace) -> int:
     return 0
 
 
-DEMO_SCENARIOS = ("paper", "paper-vertical")
-
-
 def _compare_quietly(argv: list[str]) -> int:
     """One demo scenario in a worker process (no progress bars: the parent shows one)."""
     return compare(build_parser().parse_args([*argv, "--quiet"]))
 
 
 def demo(args: argparse.Namespace) -> int:
-    """``mjcbf compare`` for both paper scenarios, one process each (two cores, half the time)."""
+    """``mjcbf compare`` for both paper scenarios, one process each (two cores, half the time),
+    into ``OUT/<scenario>``; a non-empty one is refused unless ``--force``, before anything runs
+    (other files in ``OUT`` are never touched)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm import tqdm
 
-    if Path(args.out).exists() and not Path(args.out).is_dir():
-        raise InvalidParameterError(f"--out {str(args.out)!r} is a file, not a folder")
-    duration = [] if args.duration is None else ["--duration", str(args.duration)]
+    check_out(args.out, args.force, parts=DEMO_SCENARIOS)
+    duration = [] if args.duration is None else ["--duration", repr(args.duration)]
     jobs = [
         ["compare", "--scenario", s, "--out", str(args.out / s), "--force", *duration]
         for s in DEMO_SCENARIOS
     ]
+    for job in jobs:  # the workers' checks, here: a refusal comes before either one starts
+        _check(build_parser().parse_args(job))
     context = multiprocessing.get_context("spawn")  # no GL or MuJoCo state crosses a fork
     with ProcessPoolExecutor(max_workers=len(jobs), mp_context=context) as pool:
         futures = [pool.submit(_compare_quietly, job) for job in jobs]

@@ -25,7 +25,7 @@ from mjcbf.safety.filter import CBFFilter
 from mjcbf.safety.geometry import Geom, Subtree, resolve_robot
 from mjcbf.safety.monitor import SafetyMonitor
 from mjcbf.safety.wrapper import SafeActionWrapper
-from mjcbf.validate import positive
+from mjcbf.validate import flag, positive, require
 
 Array = NDArray[np.float64]
 # summary.json keys every run writes (design.md's contract; paper runs add scenario and final_q,
@@ -101,12 +101,38 @@ def _safe(
     )
 
 
+MAX_DURATION = 3600.0
+"""Longest run [s]: its trajectory is kept in memory (3.6 million rows at 1 ms)."""
+
+
+def control_steps(duration: float, period: float, what: str) -> int:
+    """Control steps of a run of ``duration`` [s] at ``period`` [s]: ``round(duration /
+    period)``, at least one.
+
+    Raises:
+        InvalidParameterError: ``duration`` is shorter than one control period of ``what``
+            (the message names that minimum) or longer than :data:`MAX_DURATION`.
+    """
+    duration = positive("duration", duration, "[s]")
+    if not period * (1.0 - 1e-9) <= duration <= MAX_DURATION:
+        raise InvalidParameterError(
+            f"duration must be at least one control period of {what} ({period:g} s) and at "
+            f"most {MAX_DURATION:g} s, got {duration!r}"
+        )
+    return max(1, round(duration / period))
+
+
 def run_scenario(config: RunConfig, progress: bool = True) -> Run:
     """Simulate ``config`` with one PD/filter call per physics step (RK4, 1 ms).
 
     Row k of the trajectory is the state at t = (k+1)·dt after physics step k, the actions
-    (nominal and applied) of that step, and h̃ and V recomputed from that state.
+    (nominal and applied) of that step, and h̃ and V recomputed from that state. The env is
+    closed at the end (its model and data stay readable in ``Run.env``), also when the run
+    fails.
     """
+    require("config", config, RunConfig, "a mjcbf.simulate.RunConfig")
+    flag("config.filtered", config.filtered)
+    progress = flag("progress", progress)
     scenario = get_scenario(config.scenario)
     duration = positive(
         "duration", scenario.duration if config.duration is None else config.duration, "[s]"
@@ -121,71 +147,77 @@ def run_scenario(config: RunConfig, progress: bool = True) -> Run:
         obstacle_radius=scenario.obstacle_radius,
         render_mode="rgb_array",
     )
-    obstacles = (Sphere(center=scenario.obstacle_center, radius=scenario.obstacle_radius),)
-    env: Any = _safe(base, obstacles, config) if config.filtered else base
-    # measures h̃ and V only
-    meter = CBFFilter(base.model, obstacles, time_headway=config.time_headway, alpha=config.alpha)
-    env.reset(seed=0, options={"scenario": scenario.name})
-    model, data = base.model, base.data
-    controller = PDController(model, scenario.reference, kp=scenario.kp, kd=scenario.kd)
-    dt = model.opt.timestep
-    n = round(duration / dt)
-    rec = {
-        "t": np.zeros(n),
-        "q": np.zeros((n, model.nq)),
-        "qd": np.zeros((n, model.nv)),
-        "u_nominal": np.zeros((n, model.nu)),
-        "u": np.zeros((n, model.nu)),
-        "h": np.zeros(n),
-        "V": np.zeros(n),
-        "active": np.zeros(n, dtype=bool),
-    }
-    infeasible = 0
-    filter_times = []
-    mujoco.mj_forward(model, data)
-    label = f"{scenario.name} {'filtered' if config.filtered else 'unfiltered'}"
-    start = time.perf_counter()
-    for k in tqdm(range(n), desc=label, unit="step", disable=not progress, mininterval=0.5):
-        u_nominal = controller(data)
-        if config.filtered:
-            tic = time.perf_counter()
-            env.step(u_nominal)
-            filter_times.append(time.perf_counter() - tic)
-            result = env.last_result
-            rec["u"][k], rec["active"][k] = result.u, result.active
-            infeasible += not result.feasible
-        else:
-            env.step(u_nominal)
-            rec["u"][k] = u_nominal
+    try:  # closed however the run ends (its renderer, once made, holds a GL context)
+        obstacles = (Sphere(center=scenario.obstacle_center, radius=scenario.obstacle_radius),)
+        env: Any = _safe(base, obstacles, config) if config.filtered else base
+        # measures h̃ and V only
+        meter = CBFFilter(
+            base.model, obstacles, time_headway=config.time_headway, alpha=config.alpha
+        )
+        env.reset(seed=0, options={"scenario": scenario.name})
+        model, data = base.model, base.data
+        controller = PDController(model, scenario.reference, kp=scenario.kp, kd=scenario.kd)
+        dt = model.opt.timestep
+        n = control_steps(duration, dt, scenario.name)
+        rec = {
+            "t": np.zeros(n),
+            "q": np.zeros((n, model.nq)),
+            "qd": np.zeros((n, model.nv)),
+            "u_nominal": np.zeros((n, model.nu)),
+            "u": np.zeros((n, model.nu)),
+            "h": np.zeros(n),
+            "V": np.zeros(n),
+            "active": np.zeros(n, dtype=bool),
+        }
+        infeasible = 0
+        filter_times = []
         mujoco.mj_forward(model, data)
-        rows = meter.rows(data)
-        rec["t"][k] = (k + 1) * dt
-        rec["q"][k], rec["qd"][k] = data.qpos, data.qvel
-        rec["u_nominal"][k] = u_nominal
-        rec["h"][k] = min(row.h for row in rows)
-        rec["V"][k] = min(row.V for row in rows)
-    wall = time.perf_counter() - start
-    correction = np.linalg.norm(rec["u"] - rec["u_nominal"], axis=1)
-    summary = {
-        "scenario": scenario.name,
-        "filter": config.filtered,
-        "steps": n,
-        "duration_s": n * dt,
-        "timestep_s": dt,
-        "time_headway_s": config.time_headway,
-        "alpha_per_s": config.alpha,
-        "discretization": config.discretization if config.filtered else None,
-        "min_V": float(rec["V"].min()),
-        "min_h": float(rec["h"].min()),
-        "violation_steps": int(np.count_nonzero(rec["V"] < 0.0)),
-        "filter_active_steps": int(np.count_nonzero(rec["active"])),
-        "infeasible_steps": int(infeasible),
-        "max_correction": float(correction.max()),
-        "final_q": rec["q"][-1].tolist(),
-        "final_V": float(rec["V"][-1]),
-        "wall_time_s": wall,
-        "wrapped_step_median_us": float(np.median(filter_times) * 1e6) if filter_times else None,
-    }
+        label = f"{scenario.name} {'filtered' if config.filtered else 'unfiltered'}"
+        start = time.perf_counter()
+        for k in tqdm(range(n), desc=label, unit="step", disable=not progress, mininterval=0.5):
+            u_nominal = controller(data)
+            if config.filtered:
+                tic = time.perf_counter()
+                env.step(u_nominal)
+                filter_times.append(time.perf_counter() - tic)
+                result = env.last_result
+                rec["u"][k], rec["active"][k] = result.u, result.active
+                infeasible += not result.feasible
+            else:
+                env.step(u_nominal)
+                rec["u"][k] = u_nominal
+            mujoco.mj_forward(model, data)
+            rows = meter.rows(data)
+            rec["t"][k] = (k + 1) * dt
+            rec["q"][k], rec["qd"][k] = data.qpos, data.qvel
+            rec["u_nominal"][k] = u_nominal
+            rec["h"][k] = min(row.h for row in rows)
+            rec["V"][k] = min(row.V for row in rows)
+        wall = time.perf_counter() - start
+        correction = np.linalg.norm(rec["u"] - rec["u_nominal"], axis=1)
+        median_us = float(np.median(filter_times) * 1e6) if filter_times else None
+        summary = {
+            "scenario": scenario.name,
+            "filter": config.filtered,
+            "steps": n,
+            "duration_s": n * dt,
+            "timestep_s": dt,
+            "time_headway_s": config.time_headway,
+            "alpha_per_s": config.alpha,
+            "discretization": config.discretization if config.filtered else None,
+            "min_V": float(rec["V"].min()),
+            "min_h": float(rec["h"].min()),
+            "violation_steps": int(np.count_nonzero(rec["V"] < 0.0)),
+            "filter_active_steps": int(np.count_nonzero(rec["active"])),
+            "infeasible_steps": int(infeasible),
+            "max_correction": float(correction.max()),
+            "final_q": rec["q"][-1].tolist(),
+            "final_V": float(rec["V"][-1]),
+            "wall_time_s": wall,
+            "wrapped_step_median_us": median_us,
+        }
+    finally:
+        base.close()
     return Run(scenario, config, rec, summary, dt, base)
 
 
@@ -315,6 +347,9 @@ def _check_env_config(config: EnvConfig) -> None:
         raise InvalidParameterError(
             f"policy must be one of {', '.join(POLICIES)}, got {config.policy!r}"
         )
+    seed = config.seed
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise InvalidParameterError(f"seed must be an integer >= 0, got {seed!r}")
 
 
 def _env_duration(config: EnvConfig, period: float) -> float:
@@ -338,12 +373,23 @@ def run_env(config: EnvConfig, progress: bool = True) -> EnvRun:
     and ``fromto``: the witness segment [m] (robot geom → obstacle geom) of the barrier of least
     V when that is a geom pair, else NaN. Shape (6,) per row.
 
+    The env is closed at the end (its model and data stay readable in ``EnvRun.env``), also
+    when the run fails.
+
     Raises:
         MjcbfError: An unknown env, body, site or geom (the message lists the valid names), or
             a config the filter refuses; raised before anything is simulated.
     """
     _check_env_config(config)
     env = make_env(config.env_id)
+    try:
+        return _run_env(config, env, progress)
+    finally:
+        env.close()
+
+
+def _run_env(config: EnvConfig, env: Any, progress: bool) -> EnvRun:
+    """``run_env`` on the env made for it."""
     model, data = env.model, env.data
     obstacles = [Geom(name) for name in config.obstacles]
     robot = None if config.robot is None else Subtree(config.robot)
@@ -360,7 +406,7 @@ def run_env(config: EnvConfig, progress: bool = True) -> EnvRun:
     dt = float(model.opt.timestep)
     n_sub = int(getattr(env, "frame_skip", 1))
     duration = _env_duration(config, dt * n_sub)
-    n_ctrl = max(1, round(duration / (dt * n_sub)))
+    n_ctrl = control_steps(duration, dt * n_sub, config.env_id)
     n = n_ctrl * n_sub
     policy = make_policy(config, env, robot_geoms, n_ctrl)
     rec: dict[str, Array] = {

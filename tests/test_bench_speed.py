@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from mjcbf.bench import speed
+from mjcbf.bench.options import fresh_folder
 from mjcbf.cli import main
 
 CASE_KEYS = {"key", "label", "group", "problem", "median_us", "p99_us", "mean_us", "min_us"}
@@ -133,3 +135,30 @@ def test_benchmark_state_is_active(quick_run: tuple[Path, dict[str, Any], int]) 
         assert p["rows_violated_by_nominal"] >= 1
         assert p["rows_active_at_answer"] >= 1
     assert problems["P8"]["rows_active_at_answer"] >= 2
+
+
+RESULTS = Path(__file__).resolve().parent.parent / "benchmarks" / "results"
+
+
+def _snapshot(folder: Path) -> dict[str, tuple[int, int]]:
+    """(size, mtime [ns]) of every file under ``folder``, by relative path."""
+    return {
+        str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_without_out_a_fresh_folder_under_the_cwd_never_the_committed_results(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    committed = _snapshot(RESULTS)
+    monkeypatch.chdir(tmp_path)
+    assert main(["bench", "speed", "--quick", "--no-peers", "--no-plot"]) == 0
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no benchmarks/results here either
+    (written,) = (tmp_path / "out" / "bench").iterdir()
+    assert re.fullmatch(r"speed-\d{8}-\d{6}", written.name)
+    assert {p.name for p in written.iterdir()} == {"results.json", "results.md"}
+    assert _snapshot(RESULTS) == committed
+    again = fresh_folder("speed")  # the next run's folder, though in the same second
+    assert again.name != written.name and not again.exists()

@@ -16,6 +16,8 @@ from mjcbf.safety import CBFFilter, HalfSpace, Sphere
 from mjcbf.safety.conditions import SampledCondition
 
 MODEL = build_model(ArmParameters(gravity=9.81))
+# the paper's unbounded torques (ctrl_bounds=None needs actuators that MuJoCo does not clamp)
+FREE = build_model(ArmParameters(gravity=9.81, ctrl_limited=False))
 OBSTACLE = Sphere((0.0, -2.0), 0.2)
 angles = st.floats(-np.pi, np.pi, allow_nan=False)
 speeds = st.floats(-2.0, 2.0, allow_nan=False)
@@ -34,8 +36,8 @@ def _at(model: mujoco.MjModel, q: np.ndarray, qd: np.ndarray) -> mujoco.MjData:
 def test_filtered_action_satisfies_the_cbf_row(
     q1: float, q2: float, qd1: float, qd2: float, u1: float, u2: float
 ) -> None:
-    cbf = CBFFilter(MODEL, [OBSTACLE], ctrl_bounds=None)
-    data = _at(MODEL, np.array([q1, q2]), np.array([qd1, qd2]))
+    cbf = CBFFilter(FREE, [OBSTACLE], ctrl_bounds=None)
+    data = _at(FREE, np.array([q1, q2]), np.array([qd1, qd2]))
     (row,) = cbf.rows(data)
     if row.h < 0.0:  # the property is stated on the safe set h̃ ≥ 0
         return
@@ -123,8 +125,8 @@ def test_bad_nominal_action_is_refused() -> None:
 
 
 def test_class_k_callable_alpha_is_used() -> None:
-    data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([1.0, 0.0]))
-    cubic = CBFFilter(MODEL, [OBSTACLE], alpha=lambda h: 5.0 * h**3, ctrl_bounds=None)
+    data = _at(FREE, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([1.0, 0.0]))
+    cubic = CBFFilter(FREE, [OBSTACLE], alpha=lambda h: 5.0 * h**3, ctrl_bounds=None)
     qp, _ = cubic.build_qp(data, np.zeros(2))
     rows = cubic.rows(data)
     assert qp.b[0] == pytest.approx(-(rows[0].a + 5.0 * rows[0].h ** 3))
@@ -160,8 +162,8 @@ def test_sampled_data_row_predicts_the_next_step(rng: np.random.Generator) -> No
 
 
 def test_erratum3_alpha_acts_on_h_tilde_not_on_V() -> None:
-    cbf = CBFFilter(MODEL, [OBSTACLE], alpha=2.0, ctrl_bounds=None)
-    data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([0.8, 0.0]))  # V̇ ≠ 0
+    cbf = CBFFilter(FREE, [OBSTACLE], alpha=2.0, ctrl_bounds=None)
+    data = _at(FREE, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([0.8, 0.0]))  # V̇ ≠ 0
     qp, _ = cbf.build_qp(data, np.zeros(2))
     (row,) = cbf.rows(data)
     assert abs(row.h - row.V) > 0.1  # h̃ and V differ here
@@ -172,8 +174,8 @@ def test_erratum3_alpha_acts_on_h_tilde_not_on_V() -> None:
 def test_erratum4_the_row_constrains_dh_dt_and_so_depends_on_u() -> None:
     # As printed, Eq. 15 constrains h̃ + α(h̃) ≥ 0, which no choice of τ can change. The
     # filter's row is dh̃/dt + α(h̃) = L u + a + α(h̃) ≥ 0 (Definition 1), and L ≠ 0 here.
-    cbf = CBFFilter(MODEL, [OBSTACLE], ctrl_bounds=None)
-    data = _at(MODEL, np.array([-np.pi / 2 - 0.2, 0.0]), np.array([1.0, 0.0]))
+    cbf = CBFFilter(FREE, [OBSTACLE], ctrl_bounds=None)
+    data = _at(FREE, np.array([-np.pi / 2 - 0.2, 0.0]), np.array([1.0, 0.0]))
     (row,) = cbf.rows(data)
     assert np.linalg.norm(row.L) > 0.1
     result = cbf.filter(data, np.zeros(2))
@@ -183,7 +185,7 @@ def test_erratum4_the_row_constrains_dh_dt_and_so_depends_on_u() -> None:
 def test_erratum5_singular_arm_with_L_zero_is_handled() -> None:
     # Arm stretched straight down at the obstacle's centre: Jᵀn = 0, so L = 0 and no torque
     # changes dh̃/dt. The filter must neither divide by ‖L‖ nor pretend to be feasible.
-    horizontal = build_model(ArmParameters(gravity=0.0))
+    horizontal = build_model(ArmParameters(gravity=0.0, ctrl_limited=False))
     cbf = CBFFilter(horizontal, [Sphere((0.0, -2.5), 0.2)], ctrl_bounds=None)
     data = _at(horizontal, np.array([-np.pi / 2, 0.0]), np.array([0.0, 0.0]))
     (row,) = cbf.rows(data)
@@ -217,9 +219,9 @@ def test_pd_controller_is_eq5_at_the_current_state() -> None:
 
 
 def test_explicit_bounds_may_leave_some_ctrl_unbounded() -> None:
-    cbf = CBFFilter(MODEL, [OBSTACLE], ctrl_bounds=([-1.0, -np.inf], [1.0, np.inf]))
+    cbf = CBFFilter(FREE, [OBSTACLE], ctrl_bounds=([-1.0, -np.inf], [1.0, np.inf]))
     assert cbf.bounds is not None and np.isinf(cbf.bounds[1][1])
-    data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.2]), np.array([1.0, -0.5]))
+    data = _at(FREE, np.array([-np.pi / 2 - 0.3, 0.2]), np.array([1.0, -0.5]))
     result = cbf.filter(data, np.array([-1.0, 3.0]))
     assert result.feasible and result.active and abs(result.u[0]) <= 1.0
 
@@ -236,22 +238,22 @@ def test_the_result_does_not_alias_the_nominal_action() -> None:
 def test_non_finite_states_and_alpha_values_never_pass_as_safe() -> None:
     """Issue 12: a NaN in qvel gives a finite best effort with feasible=False (every path); an
     α that returns NaN raises an error naming α; a point already inside is never feasible."""
-    variants: list[dict[str, Any]] = [
-        {"ctrl_bounds": None},  # the compiled one-row path
-        {"discretization": "sampled"},
-        {},  # one row, ctrl box
+    variants: list[tuple[mujoco.MjModel, dict[str, Any]]] = [
+        (FREE, {"ctrl_bounds": None}),  # the compiled one-row path
+        (MODEL, {"discretization": "sampled"}),
+        (MODEL, {}),  # one row, ctrl box
     ]
-    for kwargs in variants:
-        cbf = CBFFilter(MODEL, [OBSTACLE], **kwargs)
-        data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([np.nan, 0.0]))
+    for model, kwargs in variants:
+        cbf = CBFFilter(model, [OBSTACLE], **kwargs)
+        data = _at(model, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([np.nan, 0.0]))
         result = cbf.filter(data, np.array([0.5, -0.5]))
         assert np.all(np.isfinite(result.u)) and not result.feasible, kwargs
         assert result.status == "infeasible"
-    nan_alpha = CBFFilter(MODEL, [OBSTACLE], alpha=lambda h: float("nan"), ctrl_bounds=None)
-    data = _at(MODEL, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([1.0, 0.0]))
+    nan_alpha = CBFFilter(FREE, [OBSTACLE], alpha=lambda h: float("nan"), ctrl_bounds=None)
+    data = _at(FREE, np.array([-np.pi / 2 - 0.3, 0.0]), np.array([1.0, 0.0]))
     with pytest.raises(InvalidParameterError, match=r"alpha returned nan for h̃ = "):
         nan_alpha.filter(data, np.zeros(2))
-    inside = _at(MODEL, np.array([-np.pi / 2, 0.0]), np.zeros(2))  # the tip at the centre
-    for kwargs in variants[:2]:
-        result = CBFFilter(MODEL, [OBSTACLE], **kwargs).filter(inside, np.zeros(2))
+    for model, kwargs in variants[:2]:
+        inside = _at(model, np.array([-np.pi / 2, 0.0]), np.zeros(2))  # the tip at the centre
+        result = CBFFilter(model, [OBSTACLE], **kwargs).filter(inside, np.zeros(2))
         assert result.V < 0.0 and not result.feasible and result.status == "infeasible"

@@ -330,8 +330,8 @@ def test_point_against_a_model_geom_matches_the_python_sphere() -> None:
     model, data = env.model, env.data
     data.qvel[:] = (0.7, -0.4)
     mujoco.mj_forward(model, data)
-    by_geom = CBFFilter(model, [Geom("obstacle_geom")], time_headway=1.8, ctrl_bounds=None)
-    by_sphere = CBFFilter(model, env.obstacles, time_headway=1.8, ctrl_bounds=None)
+    by_geom = CBFFilter(model, [Geom("obstacle_geom")], time_headway=1.8)
+    by_sphere = CBFFilter(model, env.obstacles, time_headway=1.8)
     (g,), (s,) = by_geom.rows(data), by_sphere.rows(data)
     assert g.V == pytest.approx(s.V, abs=1e-12) and g.h == pytest.approx(s.h, abs=1e-12)
     np.testing.assert_allclose(g.L, s.L, rtol=1e-9, atol=1e-12)

@@ -18,6 +18,7 @@ import pytest
 from mjcbf import SafeActionWrapper, Sphere
 from mjcbf.bench import certified
 from mjcbf.envs.two_link_arm import TwoLinkArmEnv
+from mjcbf.envs.model import ArmParameters, build_model
 from mjcbf.errors import InvalidParameterError
 from mjcbf.safety.shield import MARGIN
 from mjcbf.safety.filter import CBFFilter
@@ -171,8 +172,11 @@ def test_the_wrapper_shields_by_default_only_under_ctrl_bounds() -> None:
     env = _arm()
     assert SafeActionWrapper(env, OBSTACLE).cbf.shield is not None
     assert SafeActionWrapper(env, OBSTACLE, shield="off").cbf.shield is None
-    unbounded = CBFFilter(env.model, OBSTACLE, ctrl_bounds=None, discretization="sampled")
+    free = build_model(ArmParameters(ctrl_limited=False))  # MuJoCo does not clamp its ctrl
+    unbounded = CBFFilter(free, OBSTACLE, ctrl_bounds=None, discretization="sampled")
     assert unbounded.shield is None
+    with pytest.raises(InvalidParameterError, match=r"ctrl_bounds=None \(unbounded\) on a model"):
+        CBFFilter(env.model, OBSTACLE, ctrl_bounds=None, discretization="sampled")
 
 
 def test_bad_shield_options_are_refused() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -12,6 +13,7 @@ import pytest
 
 from mjcbf import cli, simulate
 from mjcbf.cli import main
+from mjcbf.errors import InvalidParameterError
 from mjcbf.policies import HOLD
 from mjcbf.simulate import (
     ENV_TRAJECTORY_KEYS,
@@ -301,3 +303,30 @@ def test_the_default_duration_is_the_envs_episode() -> None:
     config = EnvConfig("Reacher-v5", ("target",), point="fingertip", filtered=False)
     summary = run_env(config, progress=False).summary
     assert summary["control_steps"] == 50 and summary["duration_s"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"seed": -1}, "seed must be an integer >= 0, got -1"),
+        (
+            {"duration": 0.019},
+            "duration must be at least one control period of mjcbf/Arm7-v0 (0.02 s) and at most "
+            "3600 s, got 0.019",
+        ),
+        (
+            {"duration": 1e9},
+            "duration must be at least one control period of mjcbf/Arm7-v0 (0.02 s) and at most "
+            "3600 s, got 1000000000.0",
+        ),
+    ],
+)
+def test_a_seed_or_duration_out_of_range_is_refused_before_the_run(
+    changes: dict[str, Any], message: str
+) -> None:
+    config = dataclasses.replace(
+        EnvConfig("mjcbf/Arm7-v0", ("obstacle",), robot="link1"), **changes
+    )
+    with pytest.raises(InvalidParameterError) as err:
+        run_env(config, progress=False)
+    assert str(err.value) == message

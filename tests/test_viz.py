@@ -6,6 +6,7 @@ Render tests need an OpenGL context: they skip, with the reason, only when no he
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import re
@@ -255,6 +256,31 @@ def test_comparison_video_puts_the_runs_side_by_side(
     assert frames.shape == (round(DURATION * 5), 120, 320, 3)
     last = frames[-1].astype(int)  # at 6 s the unfiltered arm is elsewhere than the filtered one
     assert np.abs(last[:, :160] - last[:, 160:]).mean() > 1.0
+
+
+def _open_renderers() -> dict[int, mujoco.Renderer]:
+    """Live ``mujoco.Renderer`` objects that still hold their rendering context (by id)."""
+    return {
+        id(obj): obj
+        for obj in gc.get_objects()
+        if type(obj) is mujoco.Renderer and obj._mjr_context is not None  # no __class__ lookups
+    }
+
+
+def test_a_video_failing_mid_way_has_closed_its_renderer(
+    rendering: str, paper_runs: dict[bool, Run], tmp_path: Path
+) -> None:
+    """The encoder fails while frames are being rendered (the path is a folder, ffmpeg exits, a
+    640x480 frame overflows the pipe: broken pipe): when the error reaches the caller, the
+    renderer is closed, not left to the garbage collector (the traceback the caller holds
+    keeps the suspended frame generator alive)."""
+    before = set(_open_renderers())
+    path = tmp_path / "folder.mp4"
+    path.mkdir()
+    with pytest.raises(RuntimeError, match=r"folder\.mp4") as failure:
+        video.write_video(paper_runs[True], path, fps=30, width=640, height=480, progress=False)
+    assert failure.value.__traceback__ is not None  # held, as a caller's `except` holds it
+    assert set(_open_renderers()) - before == set()
 
 
 # --- figures ------------------------------------------------------------------------------------

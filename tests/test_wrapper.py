@@ -151,7 +151,7 @@ def test_non_box_and_non_mujoco_envs_are_refused() -> None:
 def test_cost_flags_any_physics_step_inside_the_obstacle() -> None:
     # frame_skip 20: the tip dives in and may leave again within one env step
     base = TwoLinkArmEnv(frame_skip=20)
-    wrapped = SafeActionWrapper(base, [OBSTACLE], discretization="continuous", ctrl_bounds=None)
+    wrapped = SafeActionWrapper(base, [OBSTACLE], discretization="continuous")
     wrapped.reset(seed=0, options={"scenario": "paper"})
     base.set_state(np.array([-np.pi / 2 + 0.1, 0.0]), np.array([-3.0, 0.0]))
     _, _, _, _, info = wrapped.step(np.zeros(2))

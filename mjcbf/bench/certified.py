@@ -456,9 +456,10 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from mjcbf.bench import report
-    from mjcbf.bench.violations import size_of
+    from mjcbf.bench.violations import size_of, suite_folder
 
     n_episodes, duration = size_of(args, DEFAULT_SIZE, QUICK_SIZE, DEFAULT_SIZE)
+    out = suite_folder(args)
     case_list = cases(args.periods, args.envs)
     tic = time.perf_counter()
     rows, records, starts = sweep(
@@ -508,10 +509,10 @@ def run(args: argparse.Namespace) -> int:
             for key, group in starts.items()
         },
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     table = markdown_table(rows)
-    (args.out / "results.md").write_text(
+    (out / "results.md").write_text(
         "# Violations from certified starts (`mjcbf bench violations --suite certified`)\n\n"
         + (__doc__ or "").split("\n\n", 1)[-1]
         + f"\n{len(records)} runs of {duration:g} s, {n_episodes} episodes per case, "
@@ -520,8 +521,8 @@ def run(args: argparse.Namespace) -> int:
         + ("\n![min V per episode](min_V_certified.png)\n" if not args.no_plots else "")
     )
     if not args.no_plots:
-        plot_min_V(rows, records, args.out / "min_V_certified.png")
+        plot_min_V(rows, records, out / "min_V_certified.png")
     if not args.quiet:
         print(table)
-        print(f"{len(records)} runs in {wall:.1f} s wall; wrote {args.out}")
+        print(f"{len(records)} runs in {wall:.1f} s wall; wrote {out}")
     return 0

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from mjcbf.bench.options import add_output_options, output_folder
 from mjcbf.errors import InvalidParameterError, MjcbfError
 
 SCHEMA = "mjcbf.bench.rl/1"
@@ -331,9 +332,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seeds", type=int, default=2, help="seeds 0..K-1, each trained both ways (default 2)"
     )
-    parser.add_argument(
-        "--out", type=Path, default=Path("benchmarks/results/rl"), help="output folder"
-    )
+    add_output_options(parser, "rl")
     parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
     parser.add_argument(
         "--time-headway", type=float, default=TIME_HEADWAY, help=f"τ_d [s] ({TIME_HEADWAY})"
@@ -478,10 +477,14 @@ def plot(runs: Sequence[dict[str, Any]], path: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """``mjcbf bench rl``: train, evaluate, write results.json, results.md and training.png."""
+    """``mjcbf bench rl``: train, evaluate, write results.json, results.md and training.png
+    into ``--out`` (default: a fresh ``out/bench/rl-<time>``). Every run trains from scratch;
+    nothing is resumed, so a non-empty ``--out`` is refused unless ``--force``, before training.
+    """
     import importlib.util
 
     specs = specs_from(args)
+    out = output_folder(args, "rl")
     if any(importlib.util.find_spec(m) is None for m in ("stable_baselines3", "torch")):
         raise MjcbfError(
             "mjcbf bench rl needs Stable-Baselines3 and torch: pip install 'mjcbf[rl]'"
@@ -525,13 +528,13 @@ def run(args: argparse.Namespace) -> int:
         "runs": runs,
         "summary": summarize(runs),
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    written = [args.out / "results.json", args.out / "results.md"]
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / "results.json", out / "results.md"]
     written[0].write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     written[1].write_text(markdown(results), encoding="utf-8")
     if not args.no_plots:
-        plot(runs, args.out / "training.png")
-        written.append(args.out / "training.png")
+        plot(runs, out / "training.png")
+        written.append(out / "training.png")
     if not args.quiet:
         print(markdown(results))
         for path in written:

@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mjcbf.bench.machine import cpu_model, usable_cores
+from mjcbf.bench.options import add_output_options, output_folder, positive_float, positive_int
 
 Array = NDArray[np.float64]
 
@@ -222,7 +223,7 @@ def make_problems(model: mujoco.MjModel) -> dict[str, Problem]:
             _spheres(spec),
             time_headway=TAU_D,
             alpha=ALPHA,
-            ctrl_bounds="auto" if bounded else None,
+            ctrl_bounds=(-np.ones(model.nu), np.ones(model.nu)) if bounded else None,
             discretization="continuous",
         )
 
@@ -1205,15 +1206,15 @@ def print_summary(results: dict[str, Any]) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``mjcbf bench speed``."""
-    parser.add_argument(
-        "--out", type=Path, default=Path("benchmarks/results/speed"), help="output folder"
-    )
+    add_output_options(parser, "speed")
     parser.add_argument("--quick", action="store_true", help="tiny run (a few hundred calls)")
-    parser.add_argument("--calls", type=int, default=None, help="timed calls per case (max)")
     parser.add_argument(
-        "--seconds-per-case", type=float, default=None, help="time budget per case [s]"
+        "--calls", type=positive_int, default=None, help="timed calls per case (max)"
     )
-    parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds")
+    parser.add_argument(
+        "--seconds-per-case", type=positive_float, default=None, help="time budget per case [s]"
+    )
+    parser.add_argument("--rounds", type=positive_int, default=None, help="interleaved rounds")
     parser.add_argument("--no-peers", action="store_true", help="skip qpsolvers, cvxpy, cbfpy")
     parser.add_argument("--no-plot", action="store_true", help="do not draw medians.png")
 
@@ -1233,7 +1234,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
         if getattr(args, "quick", False)
         else Settings()
     )
-    calls = args.calls if getattr(args, "calls", None) else base.calls
+    calls = getattr(args, "calls", None) or base.calls  # the options' types refuse 0
     seconds = getattr(args, "seconds_per_case", None) or base.seconds_per_case
     rounds = getattr(args, "rounds", None) or base.rounds
     return Settings(
@@ -1249,11 +1250,13 @@ def settings_from(args: argparse.Namespace) -> Settings:
 
 def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True) -> dict[str, Any]:
     """Set up every case, measure them side by side, and return the results (JSON-ready)."""
-    from mjcbf.envs import build_model
+    from mjcbf.envs import ArmParameters, build_model
 
     t_start = time.perf_counter()
     machine = machine_info()
-    model = build_model()
+    # MuJoCo does not clamp ctrl here, so that P1 may be unbounded (ctrl_bounds=None); P2 and
+    # P8 bound it to the asset's ctrlrange [-1, 1] explicitly
+    model = build_model(ArmParameters(ctrl_limited=False))
     problems = make_problems(model)
     if progress:
         print("setting up cases ...", file=sys.stderr, flush=True)
@@ -1367,10 +1370,11 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
 
 
 def run(args: argparse.Namespace) -> int:
-    """``mjcbf bench speed``: measure, print, write results.json, results.md and medians.png."""
+    """``mjcbf bench speed``: measure, print, write results.json, results.md and medians.png
+    into ``--out`` (default: a fresh ``out/bench/speed-<time>``; checked before measuring)."""
     settings = settings_from(args)
+    out = output_folder(args, "speed")
     results = run_benchmark(settings, peers=not getattr(args, "no_peers", False))
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results["settings"]["wall_s"] = round(results["settings"]["wall_s"], 1)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")

@@ -28,6 +28,7 @@ import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import mujoco
@@ -36,6 +37,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from mjcbf.bench.episodes import NOMINAL_TORQUE, TIME_HEADWAY, Episode, make_policy, sample_episodes
+from mjcbf.bench.options import add_output_options, nonnegative_int, output_folder
 from mjcbf.errors import InvalidParameterError, MjcbfError
 
 Array = NDArray[np.float64]
@@ -490,16 +492,9 @@ def sweep(
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``mjcbf bench violations``."""
-    from pathlib import Path
-
     parser.description = (__doc__ or "").split("\n\n", 1)[-1]
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument(
-        "--out",
-        type=Path,
-        default=Path("benchmarks/results/violations"),
-        help="output folder (default benchmarks/results/violations)",
-    )
+    add_output_options(parser, "violations-SUITE")
     parser.add_argument(
         "--suite",
         choices=("random-starts", "certified", "wholebody"),
@@ -508,8 +503,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "torque-limited and not; certified: starts in the braking shield's certified set, the "
         "arm at ±40 N m and Reacher-v5 (mjcbf.bench.certified; --filters is ignored there); "
         "wholebody: certified starts of any MuJoCo env with a robot subtree and obstacle geoms, "
-        "by default mjcbf/Arm7-v0 (mjcbf.bench.wholebody; default --out a fresh "
-        "out/bench-wholebody)",
+        "by default mjcbf/Arm7-v0 (mjcbf.bench.wholebody)",
     )
     wholebody = parser.add_argument_group("--suite wholebody")
     wholebody.add_argument(
@@ -535,7 +529,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--time-headway", type=float, default=0.2, help="τ_d [s] of the filter (default 0.2)"
     )
     wholebody.add_argument("--alpha", type=float, default=10.0, help="α [1/s] (default 10)")
-    wholebody.add_argument("--force", action="store_true", help="write into a non-empty --out")
     parser.add_argument(
         "--envs",
         nargs="+",
@@ -543,7 +536,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=["arm", "reacher"],
         help="--suite certified: the envs (default both)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
+    parser.add_argument(
+        "--seed", type=nonnegative_int, default=0, help="seed of the episodes (default 0)"
+    )
     size = parser.add_mutually_exclusive_group()
     size.add_argument(
         "--quick",
@@ -622,6 +617,12 @@ def size_of(
     return episodes, float(duration)
 
 
+def suite_folder(args: argparse.Namespace) -> Path:
+    """``--out`` checked, or a fresh ``out/bench/violations-<suite>-<time>``
+    (:func:`mjcbf.bench.options.output_folder`)."""
+    return output_folder(args, f"violations-{args.suite}")
+
+
 def run(args: argparse.Namespace) -> int:
     """``mjcbf bench violations``: run the sweep, write results.json, results.md and plots."""
     from mjcbf.bench import report
@@ -635,6 +636,7 @@ def run(args: argparse.Namespace) -> int:
 
         return wholebody.run(args)
     n_episodes, duration = size_of(args)
+    out = suite_folder(args)
     episodes = sample_episodes(args.seed, n_episodes, duration)
     configs = configurations(args.periods, args.filters)
     machine = report.machine_info()
@@ -673,7 +675,7 @@ def run(args: argparse.Namespace) -> int:
         "runs": records,
     }
     report.validate(results)
-    written = report.write(results, args.out, plots=not args.no_plots)
+    written = report.write(results, out, plots=not args.no_plots)
     if not args.quiet:
         print(report.markdown_table(rows))
         print(

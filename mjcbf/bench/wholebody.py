@@ -73,8 +73,6 @@ POLICIES = ("random", "adversarial")
 DEFAULT_ENV, DEFAULT_ROBOT, DEFAULT_OBSTACLES = "mjcbf/Arm7-v0", "link1", ("obstacle",)
 TIME_HEADWAY, ALPHA = 0.2, 10.0  # [s], [1/s]
 DEFAULT_SIZE, QUICK_SIZE = (1000, 2.0), (4, 0.4)  # (episodes, duration [s])
-DEFAULT_OUT = Path("out/bench-wholebody")
-VIOLATIONS_DEFAULT_OUT = Path("benchmarks/results/violations")  # --out's default in violations.py
 ADVERSARIAL_SHARE_REQUIRED = 1.0 / 3.0  # unfiltered violating share of adversarial episodes
 STATE = mujoco.mjtState.mjSTATE_INTEGRATION
 ENV_STEP_CALLS_TOTAL, ENV_STEP_CALLS_MIN = 300, 20
@@ -521,27 +519,6 @@ def obstacles_of(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(args.obstacle) if args.obstacle else DEFAULT_OBSTACLES
 
 
-def _non_empty(path: Path) -> bool:
-    return path.exists() and (not path.is_dir() or any(path.iterdir()))
-
-
-def output_folder(args: argparse.Namespace) -> Path:
-    """``--out``, refused if it exists non-empty unless ``--force``; without ``--out`` (the
-    option's default), a fresh ``out/bench-wholebody``, ``out/bench-wholebody-2``, ..."""
-    out = Path(args.out)
-    if out == VIOLATIONS_DEFAULT_OUT:
-        out, n = DEFAULT_OUT, 1
-        while _non_empty(out):
-            n += 1
-            out = DEFAULT_OUT.with_name(f"{DEFAULT_OUT.name}-{n}")
-        return out
-    if out.exists() and not out.is_dir():
-        raise InvalidParameterError(f"--out {out} is a file, not a folder")
-    if _non_empty(out) and not args.force:
-        raise InvalidParameterError(f"--out {out} is not empty; pass --force to write into it")
-    return out
-
-
 def _check(args: argparse.Namespace) -> None:
     if not (math.isfinite(args.time_headway) and args.time_headway > 0.0):
         raise InvalidParameterError(f"--time-headway must be > 0 [s], got {args.time_headway}")
@@ -553,11 +530,11 @@ def run(args: argparse.Namespace) -> int:
     """``mjcbf bench violations --suite wholebody``: results.json, episodes.json.gz,
     results.md and a plot of min V per episode."""
     from mjcbf.bench import report
-    from mjcbf.bench.violations import size_of
+    from mjcbf.bench.violations import size_of, suite_folder
 
     n_episodes, duration = size_of(args, DEFAULT_SIZE, QUICK_SIZE, DEFAULT_SIZE)
     _check(args)
-    out = output_folder(args)
+    out = suite_folder(args)
     setup = Setup(
         env_id=args.env,
         robot=args.robot,

@@ -47,6 +47,8 @@ class ArmParameters:
         obstacle_center: Centre y_o of the drawn obstacle, shape (2,) [m].
         obstacle_radius: Radius δ_o of the drawn obstacle [m].
         gear: Torque scale: joint torque [N m] = gear x ctrl, ctrl in [-1, 1].
+        ctrl_limited: Whether MuJoCo clamps ctrl to [-1, 1] (the default, as the asset says);
+            False gives the paper's unbounded torques, for a filter with ``ctrl_bounds=None``.
     """
 
     m1: float = 1.0
@@ -59,6 +61,7 @@ class ArmParameters:
     obstacle_center: tuple[float, float] = (0.0, -2.0)
     obstacle_radius: float = 0.2
     gear: float = 100.0
+    ctrl_limited: bool = True
 
     def __post_init__(self) -> None:
         positive("m1", self.m1, "[kg]")
@@ -68,6 +71,10 @@ class ArmParameters:
         positive("timestep", self.timestep, "[s]")
         positive("obstacle_radius", self.obstacle_radius, "[m]")
         positive("gear", self.gear, "[N m per unit ctrl]")
+        if not isinstance(self.ctrl_limited, bool):
+            raise InvalidParameterError(
+                f"ctrl_limited must be True or False, got {self.ctrl_limited!r}"
+            )
         if not math.isfinite(float(self.gravity)) or self.gravity < 0.0:
             raise InvalidParameterError(
                 f"gravity must be a finite number >= 0 [m/s^2] (it acts along -y), "
@@ -114,6 +121,8 @@ def build_model(params: ArmParameters | None = None) -> mujoco.MjModel:
     spec.geom("obstacle_geom").size = [p.obstacle_radius, 0.0, 0.0]
     for name in MOTOR_NAMES:
         spec.actuator(name).gear[0] = p.gear
+        if not p.ctrl_limited:
+            spec.actuator(name).ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
     reach = p.l1 + p.l2
     spec.geom("grid_floor").size = [1.5 * reach, 1.5 * reach, 0.1]
     spec.camera("overview").pos = [0.0, 0.0, 1.55 * reach / math.tan(math.radians(22.5))]

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 
 from mjcbf.errors import UnknownNameError
+from mjcbf.validate import positive, real, text, vector
 
 G_EARTH = 9.81  # [m/s^2]
 
@@ -43,6 +44,29 @@ class Scenario:
     l1: float = 1.0
     l2: float = 1.0
 
+    def __post_init__(self) -> None:
+        text("Scenario name", self.name)
+        for field, unit in (("q0", "[rad]"), ("qd0", "[rad/s]"), ("reference", "[rad]")):
+            value = vector(f"Scenario {field}", getattr(self, field), (2,), unit)
+            object.__setattr__(self, field, tuple(value.tolist()))
+        center = vector("Scenario obstacle_center", self.obstacle_center, (2,), "[m]")
+        object.__setattr__(self, "obstacle_center", tuple(center.tolist()))
+        for field, unit in (
+            ("kp", "[1/s^2]"),
+            ("kd", "[1/s]"),
+            ("obstacle_radius", "[m]"),
+            ("duration", "[s]"),
+            ("m1", "[kg]"),
+            ("m2", "[kg]"),
+            ("l1", "[m]"),
+            ("l2", "[m]"),
+        ):
+            object.__setattr__(
+                self, field, positive(f"Scenario {field}", getattr(self, field), unit)
+            )
+        gravity = real("Scenario gravity", self.gravity, "[m/s^2]", minimum=0.0)
+        object.__setattr__(self, "gravity", gravity)
+
 
 SCENARIOS: dict[str, Scenario] = {
     "paper": Scenario(name="paper"),
@@ -52,6 +76,7 @@ SCENARIOS: dict[str, Scenario] = {
 
 def get_scenario(name: str) -> Scenario:
     """The scenario called ``name``; an unknown name raises with the list of valid ones."""
+    text("scenario", name, f"a scenario name ({', '.join(SCENARIOS)})")
     try:
         return SCENARIOS[name]
     except KeyError:

@@ -16,7 +16,7 @@ from mjcbf.envs.model import ArmParameters, build_model
 from mjcbf.envs.scenarios import get_scenario
 from mjcbf.errors import InvalidParameterError
 from mjcbf.safety import kernels
-from mjcbf.safety.barriers import pack_obstacles
+from mjcbf.safety.barriers import Sphere, pack_obstacles
 
 _DEFAULT_SIZE = 640, 480
 _OBS_DIM = 13  # cos q (2), sin q (2), q̇ (2), r (2), end effector (2), obstacle centre (2), radius
@@ -128,7 +128,7 @@ class TwoLinkArmEnv(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
         self._ref1_mocap = int(self.model.body("reference_link1").mocapid[0])
         self._ref2_mocap = int(self.model.body("reference_link2").mocapid[0])
         # the obstacle as the filter's kernel reads it, refreshed from the attributes at each use
-        self._packed = pack_obstacles(self.obstacles)
+        self._packed = pack_obstacles((Sphere(self.params.obstacle_center, self.obstacle_radius),))
 
     def _observation_space(self) -> spaces.Box:
         reach = self.params.l1 + self.params.l2
@@ -173,9 +173,17 @@ class TwoLinkArmEnv(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
 
     @property
     def obstacles(self) -> tuple[Any, ...]:
-        """The current keep-out region as ``(mjcbf.Sphere,)`` for a filter or wrapper."""
-        from mjcbf.safety.barriers import Sphere
+        """The keep-out region for a filter or wrapper.
 
+        With ``randomize_obstacle=True`` the env moves and resizes its obstacle at every reset,
+        so this is the model's geom, ``(mjcbf.Geom("obstacle_geom"),)``, which a filter follows
+        (its pose and size are read at every call). Otherwise the obstacle is fixed and this is
+        the current ``(mjcbf.Sphere,)`` (the paper's compiled path). A ``Sphere`` is fixed by
+        definition: a filter built with it keeps guarding it wherever the env puts its own."""
+        if self.randomize_obstacle:
+            from mjcbf.safety.geometry import Geom
+
+            return (Geom("obstacle_geom"),)
         return (Sphere(center=tuple(self.obstacle_center), radius=self.obstacle_radius),)
 
     def _get_obs(self) -> Array:

@@ -12,19 +12,18 @@ with n the outward unit normal and κ the curvature term of Eq. 11, (‖ṗ‖²
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.errors import InvalidParameterError
+from mjcbf.errors import InvalidParameterError, InvalidTypeError
 from mjcbf.safety import kernels
 from mjcbf.safety.dynamics import PointState
 from mjcbf.safety.geometry import Geom
-from mjcbf.validate import positive
+from mjcbf.validate import positive, real, refuse, vector
 
 Array = NDArray[np.float64]
 
@@ -45,15 +44,6 @@ class BarrierRow(NamedTuple):
     V: float
 
 
-def _vector(name: str, value: Sequence[float], sizes: tuple[int, ...]) -> Array:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim != 1 or arr.shape[0] not in sizes or not np.all(np.isfinite(arr)):
-        raise InvalidParameterError(
-            f"{name} must hold {' or '.join(map(str, sizes))} finite numbers [m], got {value!r}"
-        )
-    return arr
-
-
 @dataclass(frozen=True)
 class Sphere:
     """A ball of radius δ around ``center`` that the point must stay out of: V = ‖p − y_o‖ − δ.
@@ -70,7 +60,7 @@ class Sphere:
     radius: float
 
     def __post_init__(self) -> None:
-        center = _vector("Sphere center", self.center, (2, 3))
+        center = vector("Sphere center", self.center, (2, 3), "[m]")
         object.__setattr__(self, "center", tuple(center.tolist()))
         object.__setattr__(self, "radius", positive("Sphere radius", self.radius, "[m]"))
 
@@ -98,16 +88,10 @@ class HalfSpace:
     offset: float
 
     def __post_init__(self) -> None:
-        normal = _vector("HalfSpace normal", self.normal, (2, 3))
-        norm = float(np.linalg.norm(normal))
-        if norm < 1e-12:
-            raise InvalidParameterError(f"HalfSpace normal must be non-zero, got {self.normal!r}")
-        if not math.isfinite(float(self.offset)):
-            raise InvalidParameterError(
-                f"HalfSpace offset must be a finite number [m], got {self.offset!r}"
-            )
-        object.__setattr__(self, "normal", tuple((normal / norm).tolist()))
-        object.__setattr__(self, "offset", float(self.offset))
+        normal = vector("HalfSpace normal", self.normal, (2, 3))
+        offset = real("HalfSpace offset", self.offset, "[m]")
+        object.__setattr__(self, "normal", tuple(unit_normal(normal, self.normal).tolist()))
+        object.__setattr__(self, "offset", offset)
 
     def distance(self, p: Array) -> float:
         """V(p) = nᵀp − o [m], by the filter's own kernel."""
@@ -118,6 +102,17 @@ class HalfSpace:
     def row(self, s: PointState, tau_d: float) -> BarrierRow:
         """The row (L, a, h̃, V); no curvature term for a plane."""
         return barrier_rows(pack_obstacles((self,)), s, tau_d)[0]
+
+
+def unit_normal(normal: Array, given: object) -> Array:
+    """``normal`` / ‖normal‖, scaled by its largest |component| first so that neither a huge
+    (1e200) nor a tiny (1e-200) normal over- or underflows; a zero normal raises naming
+    ``given``."""
+    scale = float(np.max(np.abs(normal)))
+    if scale == 0.0:
+        refuse("HalfSpace normal", "non-zero (a direction into the safe side)", given)
+    scaled = normal / scale
+    return scaled / float(np.linalg.norm(scaled))
 
 
 class PackedObstacles(NamedTuple):
@@ -170,20 +165,19 @@ def check_obstacles(obstacles: Sequence[Obstacle]) -> tuple[Obstacle, ...]:
     """A non-empty tuple of Sphere/HalfSpace/Geom, or an error naming what was given."""
     if isinstance(obstacles, _OBSTACLE_TYPES):
         return (obstacles,)
-    try:
-        items = tuple(obstacles)
-    except TypeError:
-        raise InvalidParameterError(
+    if isinstance(obstacles, (str, bytes)) or not isinstance(obstacles, Iterable):
+        raise InvalidTypeError(
             "obstacles must be mjcbf.Sphere, mjcbf.HalfSpace, mjcbf.Geom or a list of them, got "
             f"{type(obstacles).__name__}"
-        ) from None
+        )
+    items = tuple(obstacles)
     if not items:
         raise InvalidParameterError(
             "obstacles must hold at least one Sphere, HalfSpace or Geom, got none"
         )
     for item in items:
         if not isinstance(item, _OBSTACLE_TYPES):
-            raise InvalidParameterError(
+            raise InvalidTypeError(
                 "obstacles must be mjcbf.Sphere, mjcbf.HalfSpace or mjcbf.Geom, got "
                 f"{type(item).__name__}"
             )

@@ -37,9 +37,22 @@ Bounds = (
 
 def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, Array] | None:
     """Resolve ``bounds``: "auto" = the model's ctrlrange where ctrl is limited, None = unbounded,
-    or explicit (lo, hi) [ctrl units]."""
+    or explicit (lo, hi) [ctrl units].
+
+    MuJoCo clamps ctrl to the ctrlrange of a ``ctrllimited`` actuator, so a filter that plans
+    beyond it would certify torques the plant never applies: None, or explicit bounds wider than
+    the ctrlrange, on such an actuator are refused (``InvalidParameterError``, with the fix)."""
     nu = model.nu
+    limited = model.actuator_ctrllimited.astype(bool)
     if bounds is None:
+        if np.any(limited):
+            names = [model.actuator(i).name or str(i) for i in np.flatnonzero(limited)]
+            raise InvalidParameterError(
+                f"ctrl_bounds=None (unbounded) on a model whose actuators {names} are ctrllimited: "
+                "MuJoCo clamps their ctrl to the ctrlrange, so an unbounded QP would plan torques "
+                "that are never applied; use ctrl_bounds='auto' (the ctrlrange), bounds within "
+                "it, or a model without ctrllimited actuators"
+            )
         return None
     if isinstance(bounds, str):
         if bounds != "auto":
@@ -60,6 +73,15 @@ def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, A
     ):
         raise InvalidParameterError(
             f"ctrl_bounds must be two arrays of shape ({nu},) with lo <= hi, got {bounds!r}"
+        )
+    clamp_lo, clamp_hi = ctrlrange_clamp(model)
+    wider = np.flatnonzero(limited & ((lo < clamp_lo) | (hi > clamp_hi)))
+    if wider.size:
+        i = int(wider[0])
+        raise InvalidParameterError(
+            f"ctrl_bounds of actuator {model.actuator(i).name or i!r} are [{lo[i]}, {hi[i]}], "
+            f"wider than its ctrlrange [{clamp_lo[i]}, {clamp_hi[i]}] that MuJoCo clamps ctrl to; "
+            "give bounds within the ctrlrange (or ctrl_bounds='auto')"
         )
     return lo, hi
 

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import NamedTuple, cast
+from typing import NamedTuple, TypeVar, cast
 
 import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.errors import InvalidActionError, InvalidParameterError
+from mjcbf.errors import FrozenAttributeError, InvalidActionError, InvalidParameterError
 from mjcbf.safety import kernels
 from mjcbf.safety.barriers import (
     BarrierRow,
@@ -34,11 +34,13 @@ from mjcbf.safety.geometry import (
     PointGeoms,
     PointObstacles,
     Robot,
+    Subtree,
     check_measurable,
     geom_id,
     resolve_robot,
     self_collision_pairs,
 )
+from mjcbf.safety.guard import ModelCheck, OneCallAtATime, require_model
 from mjcbf.safety.qp import (
     QP,
     DaqpQP,
@@ -50,15 +52,25 @@ from mjcbf.safety.qp import (
     project_halfspace_box,
     row_slack,
 )
-from mjcbf.safety.sampled import OnePeriodPrediction
+from mjcbf.safety.sampled import OnePeriodPrediction, usable_state
 from mjcbf.safety.shield import BrakingShield, Certificate, ShieldResult
-from mjcbf.validate import positive
+from mjcbf.validate import choice, flag, integer, pair, positive, text, texts
 
 Array = NDArray[np.float64]
 Alpha = float | Callable[[float], float]
 MultiRowSolver = DaqpQP | OsqpQP | QpsolversQP
 DISCRETIZATIONS = ("continuous", "sampled")
 SHIELDS = ("auto", "on", "off")
+# [physics steps] the longest control period T: every call simulates it (MuJoCo's prediction and
+# the braking shield's rollouts: ~1 s a call at 10⁴ steps on the paper's arm, a 10⁷ period hangs
+# a call for a quarter of an hour); the benchmarks use at most 20, Gymnasium's MuJoCo envs 5
+MAX_PERIOD_STEPS = 10_000
+PERIOD_STEPS_WHY = (
+    "physics steps per control period, each simulated by every call; the benchmarks use <= 20"
+)
+_BOUNDS_VALID = "'auto', None or (lo, hi): two arrays of real numbers [ctrl units]"
+_ALPHA_VALID = "a gain > 0 [1/s] (a finite number) or an extended class-K callable"
+_T = TypeVar("_T")
 _RELINEARIZE = 1e-3  # [ctrl units] re-linearize the sampled-data rows when u moved further
 
 
@@ -84,6 +96,10 @@ class FilterResult(NamedTuple):
         shield: What the braking shield did (``mjcbf.safety.shield.ShieldResult``: its weight λ,
             0 = the QP's answer, 1 = the braking plan, and whether u is certified), or None
             without the shield.
+        constraint_force: max |qfrc_constraint| at the call [N or N m]: contacts, joint limits
+            and equalities acting on the model (0.0 when MuJoCo has no active constraint). The
+            sampled-data prediction and the shield simulate them (``mj_step``); the continuous
+            condition's rows leave them out, so its answer is exact only where this is 0.
     """
 
     u: Array
@@ -97,6 +113,7 @@ class FilterResult(NamedTuple):
     solver: str
     nearest: str = ""
     shield: ShieldResult | None = None
+    constraint_force: float = 0.0
 
 
 def _alpha_function(alpha: Alpha) -> Callable[[float], float]:
@@ -118,10 +135,14 @@ class CheckedAlpha:
         self.fn = fn
 
     def __call__(self, h: float) -> float:
+        if not math.isfinite(h):  # the state's own values are beyond float range, not α's fault
+            return math.nan  # a NaN row: never met, so the answer is infeasible
         try:
             value = float(self.fn(h))
-        except (TypeError, ValueError) as err:
-            raise InvalidParameterError(f"alpha must return a number, got an error: {err}") from err
+        except (TypeError, ValueError, ArithmeticError) as err:
+            raise InvalidParameterError(
+                f"alpha must return a finite number, got an error for h̃ = {h!r}: {err!r}"
+            ) from err
         if not math.isfinite(value):
             raise InvalidParameterError(
                 f"alpha returned {value!r} for h̃ = {h!r}; α must be an extended class-K function "
@@ -191,10 +212,26 @@ class CBFFilter:
         self_collision: bool = False,
         joint_limits: bool = False,
     ) -> None:
-        self.model = model
-        self.obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
+        self.model = require_model(model)
+        self._obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
+        self._check = ModelCheck(model)  # data of this model only (mjcbf.safety.guard)
+        self._busy = OneCallAtATime()  # one call at a time: the scratch data is shared
         self.tau_d = tau_d = positive("time_headway", time_headway, "[s]")
+        if not callable(alpha):
+            alpha = positive("alpha", alpha, valid=_ALPHA_VALID)
         self.alpha = _alpha_function(alpha)
+        if point is not None:
+            text("point", point, "a site or body name (str) or None")
+        if robot is not None and not isinstance(robot, Subtree):
+            texts("robot", robot, "mjcbf.Subtree(body) or a list of geom names")
+        self_collision = flag("self_collision", self_collision)
+        joint_limits = flag("joint_limits", joint_limits)
+        if ctrl_bounds is not None and not isinstance(ctrl_bounds, str):
+            ctrl_bounds = pair("ctrl_bounds", ctrl_bounds, _BOUNDS_VALID)
+        text("solver", solver, "'auto', 'osqp' or the name of a solver that qpsolvers knows")
+        choice("discretization", discretization, DISCRETIZATIONS)
+        period_steps = integer("period_steps", period_steps, 1, MAX_PERIOD_STEPS, PERIOD_STEPS_WHY)
+        choice("shield", shield, SHIELDS)
         if robot is not None and point is not None:
             raise InvalidParameterError(
                 f"give point= (one site or body) or robot= (geoms), not both; got point={point!r} "
@@ -205,27 +242,14 @@ class CBFFilter:
             if robot is None
             else AffineDynamics(model)
         )
-        self.clearance = Clearance(
-            model,
-            _constraints(model, self.dynamics, self.obstacles, robot, self_collision, joint_limits),
+        barriers = _constraints(
+            model, self.dynamics, self._obstacles, robot, self_collision, joint_limits
         )
+        self.clearance = Clearance(model, barriers)
         self.bounds = resolve_ctrl_bounds(model, ctrl_bounds)
         self.box = CtrlBox(model, self.dynamics.actuators, self.bounds)
         self.nu = model.nu
-        if discretization not in DISCRETIZATIONS:
-            raise InvalidParameterError(
-                f"discretization must be one of {', '.join(DISCRETIZATIONS)}, "
-                f"got {discretization!r}"
-            )
-        if int(period_steps) != period_steps or period_steps < 1:
-            raise InvalidParameterError(
-                f"period_steps must be an integer >= 1, got {period_steps!r}"
-            )
         self.discretization = discretization
-        if shield not in SHIELDS:
-            raise InvalidParameterError(
-                f"shield must be one of {', '.join(SHIELDS)}, got {shield!r}"
-            )
         if shield == "on" and discretization != "sampled":
             raise InvalidParameterError(
                 "shield='on' needs discretization='sampled' (the shield simulates the held "
@@ -259,7 +283,7 @@ class CBFFilter:
                 prune=self._packed is None,
             )
             if discretization == "sampled"
-            else ContinuousCondition(self.alpha, self.rows)
+            else ContinuousCondition(self.alpha, self._rows)
         )
         # γ of a linear α(h̃) = γ h̃ for the compiled paths (continuous rows, solver "auto"):
         # one row solved in the kernel, or several rows from the kernel; None: the general path
@@ -286,11 +310,28 @@ class CBFFilter:
         else:
             self._qp_solver = QpsolversQP(solver)
 
+    @property
+    def obstacles(self) -> tuple[Obstacle, ...]:
+        """The obstacles the filter was built for (fixed: assigning raises)."""
+        return self._obstacles
+
+    @obstacles.setter
+    def obstacles(self, value: object) -> None:
+        raise FrozenAttributeError(
+            "CBFFilter.obstacles is fixed at construction (its barriers, kernels and scratch are "
+            "built from it): build a new filter, or give an obstacle that moves as a geom of the "
+            "model, mjcbf.Geom(name), which the filter follows at every call"
+        )
+
     def reset(self) -> None:
         """Forget the previous answer (call at the start of an episode)."""
-        self._last_u = None
-        if self.shield is not None:
-            self.shield.forget()
+        self._busy.enter()
+        try:
+            self._last_u = None
+            if self.shield is not None:
+                self.shield.forget()
+        finally:
+            self._busy.exit()
 
     def certify(self, data: mujoco.MjData) -> Certificate:
         """Whether the state of ``data`` is in the braking shield's certified set (its braking
@@ -300,11 +341,25 @@ class CBFFilter:
                 "certify() needs the braking shield: discretization='sampled' with bounded ctrl "
                 "(or shield='on')"
             )
-        return self.shield.certify(data)
+        shield = self.shield
+        return self._exclusive(data, lambda: shield.certify(data))
+
+    def _exclusive(self, data: mujoco.MjData, call: Callable[[], _T]) -> _T:
+        """``call()`` for ``data`` of this filter's model, one thread at a time
+        (``mjcbf.safety.guard``)."""
+        self._check(data)
+        self._busy.enter()
+        try:
+            return call()
+        finally:
+            self._busy.exit()
 
     def rows(self, data: mujoco.MjData) -> list[BarrierRow]:
         """The barrier rows (L, a, h̃, V) at the current state (valid after ``mj_forward``): one
         per barrier (``self.clearance.names``)."""
+        return self._exclusive(data, lambda: self._rows(data))
+
+    def _rows(self, data: mujoco.MjData) -> list[BarrierRow]:
         if self._packed is not None:
             return barrier_rows(self._packed, self.dynamics.evaluate(data), self.tau_d)  # type: ignore[attr-defined]
         sol = self.dynamics.solve(data, self.box.pinned(data))
@@ -317,18 +372,34 @@ class CBFFilter:
         """The witness segment (robot point, obstacle point) [m], at the state of ``data`` (after
         ``mj_kinematics``), of the barrier that was nearest at the last call (shape (6,); NaN for
         a joint limit)."""
-        return self.clearance.segment(data, self._nearest)
+        return self._exclusive(data, lambda: self.clearance.segment(data, self._nearest))
 
     def _headways(self, data: mujoco.MjData) -> tuple[Array, Array]:
         """(h̃, V) of every barrier at the current state, without the rows' L and a."""
         if self._packed is not None:
-            rows = self.rows(data)
+            rows = self._rows(data)
             return np.array([r.h for r in rows]), np.array([r.V for r in rows])
         h, V = np.zeros(self.clearance.size), np.zeros(self.clearance.size)
         self.clearance.headways(data, self.tau_d, h, V, True)
         return h, V
 
     def build_qp(
+        self,
+        data: mujoco.MjData,
+        u_nominal: Array,
+        u_ref: Array | None = None,
+        headways: tuple[Array, Array] | None = None,
+        *,
+        box: tuple[Array | None, Array | None] | None = None,
+    ) -> tuple[QP, tuple[Array, Array]]:
+        """Eq. 15 at the current state, as values (nothing is solved); also (h̃, V) at the state.
+
+        See :meth:`_build_qp`; ``data`` must be of this filter's model."""
+        return self._exclusive(
+            data, lambda: self._build_qp(data, u_nominal, u_ref, headways, box=box)
+        )
+
+    def _build_qp(
         self,
         data: mujoco.MjData,
         u_nominal: Array,
@@ -372,7 +443,21 @@ class CBFFilter:
         return self.box.at(data)
 
     def filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
-        """The safe ctrl closest to ``u_nominal``; ``data`` must be current (``mj_forward``)."""
+        """The safe ctrl closest to ``u_nominal``; ``data`` must be current (``mj_forward``) and
+        of this filter's model. One call at a time: a call while another thread is inside
+        raises ``ConcurrentUseError`` (``mjcbf.safety.guard``)."""
+        self._check(data)
+        self._busy.enter()
+        try:
+            result = self._filter(data, u_nominal)
+        finally:
+            self._busy.exit()
+        if data.nefc:  # constraint forces act: reported in a field of their own
+            force = float(np.max(np.abs(data.qfrc_constraint)))
+            return result._replace(constraint_force=force)
+        return result
+
+    def _filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
         u_hat = np.array(u_nominal, dtype=np.float64)  # a copy: results never alias the input
         if u_hat.shape != (self.nu,):
             raise InvalidActionError(
@@ -406,12 +491,12 @@ class CBFFilter:
         # Sampled-data rows are linearized where the answer is expected: at the previous answer
         # (the filter's answer moves little between control periods), else at û clipped.
         u_ref = self._clip(u_obj if self._last_u is None else self._last_u, lo, hi)
-        qp, headways = self.build_qp(data, u_obj, u_ref, known, box=(lo, hi))
+        qp, headways = self._build_qp(data, u_obj, u_ref, known, box=(lo, hi))
         solution = self._solve(qp)
         if self.condition.relinearizes and np.max(np.abs(solution.u - u_ref)) > _RELINEARIZE:
             # The one-period map is affine in u only to first order: re-linearize once at the
             # answer, so that what remains is quadratic in the (small) change of the answer.
-            qp, headways = self.build_qp(data, u_obj, solution.u, headways, box=(lo, hi))
+            qp, headways = self._build_qp(data, u_obj, solution.u, headways, box=(lo, hi))
             solution = self._solve(qp)
         self._last_u = solution.u if self.condition.relinearizes else None
         return self._finish(data, u_hat, solution, headways)
@@ -435,8 +520,9 @@ class CBFFilter:
         return result if self.shield is None else self._shielded(data, u_hat, result)
 
     def _finite_state(self, data: mujoco.MjData) -> bool:
-        """qpos, qvel and the mocap poses (moved obstacles) hold finite numbers only."""
-        finite = bool(np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all())
+        """qpos and qvel hold numbers MuJoCo accepts (``usable_state``), the mocap poses (moved
+        obstacles) finite numbers only."""
+        finite = usable_state(data)
         if finite and self.model.nmocap:
             finite = bool(np.isfinite(data.mocap_pos).all() and np.isfinite(data.mocap_quat).all())
         return finite
@@ -480,6 +566,9 @@ class CBFFilter:
         """The QP's answer through the braking shield (``mjcbf.safety.shield``)."""
         assert self.shield is not None
         shielded = self.shield.shield(data, result.u)
+        if not np.isfinite(shielded.u).all():  # a braking plan beyond float range
+            self.shield.forget()
+            return self._unusable_state(u_hat)
         outside = result.V >= 0.0  # from inside an obstacle nothing is guaranteed
         if shielded.weight == 0.0:
             # certified: safe even where the h̃ rows were missed (then slack > 0)

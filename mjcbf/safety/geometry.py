@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 from mjcbf.errors import InvalidParameterError, UnknownNameError, UnsupportedModelError
 from mjcbf.safety import kernels
 from mjcbf.safety.dynamics import PointDynamics
+from mjcbf.validate import text
 
 if TYPE_CHECKING:
     from mjcbf.safety.barriers import HalfSpace, Sphere
@@ -53,8 +54,7 @@ class Geom:
     name: str
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise InvalidParameterError(f"Geom name must be a non-empty str, got {self.name!r}")
+        text("Geom name", self.name, "a non-empty str (a geom of the model)")
 
 
 @dataclass(frozen=True)
@@ -65,8 +65,7 @@ class Subtree:
     body: str
 
     def __post_init__(self) -> None:
-        if not isinstance(self.body, str) or not self.body:
-            raise InvalidParameterError(f"Subtree body must be a non-empty str, got {self.body!r}")
+        text("Subtree body", self.body, "a non-empty str (a body of the model)")
 
 
 Robot = Subtree | Sequence[str]
@@ -292,7 +291,15 @@ class GeomPairs(Constraint):
         return self.witness(data, k)[1].copy()
 
     def witness(self, data: mujoco.MjData, k: int) -> tuple[float, Array]:
-        """(V, fromto) of pair k: the witness segment from geom a to geom b [m]. Shape (6,)."""
+        """(V, fromto) of pair k: the witness segment from geom a to geom b [m]. Shape (6,).
+        NaN where a pose is not finite (e.g. a mocap pose set to inf after the filter's call):
+        ``mj_geomDistance`` does not return from such poses."""
+        pair = list(self.pairs[k])
+        if not (
+            np.isfinite(data.geom_xpos[pair]).all() and np.isfinite(data.geom_xmat[pair]).all()
+        ):
+            self._fromto[:] = np.nan
+            return math.nan, self._fromto
         dist = mujoco.mj_geomDistance(self.model, data, *self.pairs[k], DISTMAX, self._fromto)
         return float(dist), self._fromto
 

@@ -266,15 +266,20 @@ def qp_arrays(u_hat, L, b, lo, hi, A, lower, upper, f):
 
 @njit(cache=True, nogil=True)
 def clip_and_slack(x, L, b, lo, hi, u):
-    """u = clip(x, lo, hi); returns max(0, max_r b_r − L_r u), the rows' violation at u."""
+    """u = clip(x, lo, hi); returns max(0, max_r b_r − L_r u), the rows' violation at u (inf
+    when a row or x is not a number: a NaN row is never met)."""
     nu, m = u.shape[0], b.shape[0]
-    for i in range(nu):
-        u[i] = min(max(x[i], lo[i]), hi[i])
     slack = 0.0
+    for i in range(nu):
+        if x[i] != x[i]:
+            slack = math.inf
+        u[i] = min(max(x[i], lo[i]), hi[i])
     for r in range(m):
         gap = b[r]
         for i in range(nu):
             gap -= L[r, i] * u[i]
+        if gap != gap:
+            return math.inf
         slack = max(slack, gap)
     return slack
 

@@ -24,6 +24,7 @@ from mjcbf.safety.geometry import (
     resolve_robot,
     self_collision_pairs,
 )
+from mjcbf.safety.guard import require_model
 
 _FAR = 1e6  # [m] distmax of the ground truth: every pair is measured, however far
 
@@ -55,7 +56,7 @@ class SafetyMonitor:
         self_collision: bool = False,
         joint_limits: bool = False,
     ) -> None:
-        self.model = model
+        self.model = require_model(model)
         self.obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
         self.python = [o for o in self.obstacles if isinstance(o, (Sphere, HalfSpace))]
         self._packed = pack_obstacles(self.python)
@@ -73,6 +74,8 @@ class SafetyMonitor:
             self.pairs = tuple((r, o) for r in self.robot for o in self.geoms)
             if self_collision:
                 self.pairs += self_collision_pairs(model, self.robot)
+        # the geoms whose poses a distance reads (a NaN pose elsewhere does not matter)
+        self._measured = np.array(sorted(set(self.geoms) | set(self.robot or ())), dtype=np.int64)
         self.joint_limits = bool(joint_limits)
         hinge_slide = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
         self._limited = [
@@ -86,11 +89,16 @@ class SafetyMonitor:
         """min V [m] at the current qpos (negative: inside an obstacle, or in collision)."""
         m = self.model
         mujoco.mj_kinematics(m, data)
-        if not np.isfinite(data.geom_xpos).all():  # a NaN pose: no distance can be measured
-            return -np.inf
+        used = self._measured
+        if not (
+            np.isfinite(data.geom_xpos[used]).all() and np.isfinite(data.geom_xmat[used]).all()
+        ):
+            return -np.inf  # a NaN pose of a measured geom: no distance can be measured
         worst = np.inf
         if self.robot is None:
             p = np.asarray(data.site_xpos[self.id] if self.kind == "site" else data.xpos[self.id])
+            if not np.isfinite(p).all():
+                return -np.inf
             if self.python:
                 worst = min(worst, float(kernels.min_distance(p, *self._packed)))
             if self.geoms:

@@ -12,6 +12,7 @@ When the rows cannot all hold, every solver returns its best effort and says so 
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -61,10 +62,14 @@ def build_qp(u_nominal: Array, L: Array, b: Array, lo: Array | None, hi: Array |
 
 
 def row_slack(qp: QP, u: Array) -> float:
-    """How much the rows are violated at u: max(0, max_i b_i − L_i u)."""
+    """How much the rows are violated at u: max(0, max_i b_i − L_i u); inf when a row or u is
+    not a number (a NaN row is never met)."""
     if qp.b.size == 0:
         return 0.0
-    return max(0.0, float(np.max(qp.b - qp.L @ u)))
+    worst = float(np.max(qp.b - qp.L @ u))
+    if math.isnan(worst):
+        return math.inf
+    return max(0.0, worst)
 
 
 def _result(qp: QP, u: Array, solver: str) -> Solution:
@@ -193,6 +198,17 @@ class OsqpQP:
         self.nu, self.m, self.bounded = nu, m, bounded
         self._hard = self._setup(relaxed=False)
         self._relaxed: osqp.OSQP | None = None
+
+    def __getstate__(self) -> dict[str, object]:
+        """The state without the ``osqp.OSQP`` problems (native objects that do not pickle):
+        a copy sets them up again, cold-started, and gives the same answers to solver
+        tolerance."""
+        return {"nu": self.nu, "m": self.m, "bounded": self.bounded}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self._hard = self._setup(relaxed=False)
+        self._relaxed = None
 
     def _setup(self, relaxed: bool) -> osqp.OSQP:
         nu, m = self.nu, self.m

@@ -39,12 +39,30 @@ _BAD = (
     int(mujoco.mjtWarning.mjWARN_BADQPOS),
     int(mujoco.mjtWarning.mjWARN_BADQVEL),
     int(mujoco.mjtWarning.mjWARN_BADQACC),
+    int(mujoco.mjtWarning.mjWARN_BADCTRL),  # NaN/inf ctrl: MuJoCo zeroes it
 )
 
 
+MAX_VALUE = 1e10  # mjMAXVAL: MuJoCo resets the data when |qpos|, |qvel| or |qacc| exceeds it
+
+
+def usable_state(data: mujoco.MjData) -> bool:
+    """qpos and qvel are numbers MuJoCo accepts (within ±``MAX_VALUE``; NaN is not): its next
+    ``mj_step`` from any other state resets the data to qpos0, so nothing can be said of it."""
+    return bool(np.all(np.abs(data.qpos) <= MAX_VALUE) and np.all(np.abs(data.qvel) <= MAX_VALUE))
+
+
+def clear_instabilities(data: mujoco.MjData) -> None:
+    """Zero the counts that ``instabilities`` reads (before a simulation: MuJoCo's reset clears
+    the warnings and counts one again, so a count can only be compared with zero)."""
+    for i in _BAD:
+        data.warning[i].number = 0
+
+
 def instabilities(data: mujoco.MjData) -> int:
-    """How often MuJoCo has found NaN, inf or huge values in qpos, qvel or qacc of ``data`` (and
-    reset it to qpos0): a simulation through one of these proves nothing."""
+    """How often, since ``clear_instabilities``, MuJoCo has found NaN, inf or huge values in
+    qpos, qvel or qacc of ``data`` (and reset it to qpos0), or a non-finite ctrl (and zeroed it):
+    a simulation through one of these proves nothing."""
     return sum(int(data.warning[i].number) for i in _BAD)
 
 
@@ -92,7 +110,7 @@ class OnePeriodPrediction:
         m, s, clearance = self.model, self._scratch, self.clearance
         mujoco.mj_setState(m, s, self._state, self._spec)
         s.ctrl[:] = u
-        unstable = instabilities(s)
+        clear_instabilities(s)
         n_obs = clearance.size
         h, V = np.zeros(n_obs), np.zeros(self.n_steps * n_obs)
         last = self.n_steps - 1
@@ -103,7 +121,7 @@ class OnePeriodPrediction:
                 mujoco.mj_comPos(m, s)
             out = V[j * n_obs : (j + 1) * n_obs]
             clearance.headways(s, self.tau_d, h, out, j == last)
-        if instabilities(s) > unstable:  # MuJoCo reset the unstable scratch data: fail closed
+        if instabilities(s):  # MuJoCo reset the unstable scratch data: fail closed
             h[:], V[:] = -np.inf, -np.inf
         return h, V
 

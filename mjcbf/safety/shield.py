@@ -47,7 +47,7 @@ from numpy.typing import NDArray
 from mjcbf.safety.bounds import CtrlBox
 from mjcbf.safety.dynamics import AffineDynamics
 from mjcbf.safety.geometry import Clearance
-from mjcbf.safety.sampled import instabilities
+from mjcbf.safety.sampled import clear_instabilities, instabilities, usable_state
 from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
@@ -157,17 +157,19 @@ class BrakingShield:
         """The braking rollout from a saved integration state (a new hold starts there), on the
         scratch data."""
         m, s = self.model, self._scratch
-        unstable = instabilities(s)
         mujoco.mj_setState(m, s, state, self._spec)
+        clear_instabilities(s)
         mujoco.mj_forward(m, s)
         certificate = self._braking_rollout(s)
-        if instabilities(s) > unstable:  # MuJoCo reset the unstable scratch data: proves nothing
+        if instabilities(s):  # MuJoCo reset the unstable scratch data: proves nothing
             return Certificate(False, certificate.min_V, certificate.stop_time, "unstable")
         return certificate
 
     def _braking_rollout(self, s: mujoco.MjData) -> Certificate:
         """The braking plan from the state of the scratch data ``s`` (see ``_rollout_from``)."""
         m = self.model
+        if not usable_state(s):  # MuJoCo's first step would reset it: proves nothing
+            return Certificate(False, math.nan, 0.0, "unstable")
         min_V = self.clearance.min_distance(s)
         if min_V < MARGIN:
             return Certificate(False, min_V, 0.0, "violation")
@@ -214,11 +216,11 @@ class BrakingShield:
         m, s = self.model, self._scratch
         mujoco.mj_setState(m, s, self._start, self._spec)
         s.ctrl[:] = u
-        unstable = instabilities(s)
+        clear_instabilities(s)
         safe = True
         for _ in range(self.n_steps):
             safe = self._physics_step() >= MARGIN and safe
-        safe = safe and instabilities(s) == unstable
+        safe = safe and not instabilities(s)
         mujoco.mj_getState(m, s, self._next, self._spec)
         return safe
 

@@ -17,6 +17,7 @@ refuses); the copy steps exactly like the original.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 from typing import Any
 
@@ -24,11 +25,13 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorActionWrapper, VectorEnv
 from numpy.typing import NDArray
 
-from mjcbf.errors import InvalidActionError
+from mjcbf.errors import InvalidActionError, InvalidTypeError
 from mjcbf.safety.barriers import Obstacle
 from mjcbf.safety.wrapper import SafeActionWrapper
 
 Array = NDArray[np.float64]
+# the keyword arguments a VectorSafeActionWrapper hands to each sub-env's SafeActionWrapper
+_WRAPPER_KEYWORDS = tuple(inspect.signature(SafeActionWrapper.__init__).parameters)[3:]
 
 
 class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any]):
@@ -69,14 +72,20 @@ class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any]):
         obstacles: Sequence[Obstacle] | Obstacle,
         **kwargs: Any,
     ) -> None:
-        base = env.unwrapped
+        base = getattr(env, "unwrapped", env)
         if not isinstance(base, SyncVectorEnv):
-            raise TypeError(
+            raise InvalidTypeError(
                 "VectorSafeActionWrapper needs a SyncVectorEnv (it filters in this process, "
                 f"reading each sub-env's MjData), got {type(base).__name__}; for async or "
                 "subprocess vector envs filter inside each sub-env instead: "
                 "gym.make_vec(..., wrappers=[functools.partial(mjcbf.SafeActionWrapper, "
                 "obstacles=...)])"
+            )
+        unknown = sorted(set(kwargs) - set(_WRAPPER_KEYWORDS))
+        if unknown:
+            raise InvalidTypeError(
+                f"keyword arguments must be those of SafeActionWrapper "
+                f"({', '.join(_WRAPPER_KEYWORDS)}), got {', '.join(map(repr, unknown))}"
             )
         super().__init__(env)
         self.wrappers = [SafeActionWrapper(sub, obstacles, **kwargs) for sub in base.envs]

@@ -11,13 +11,20 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from mjcbf.errors import InvalidActionError, UnsupportedModelError
+from mjcbf.errors import InvalidActionError, InvalidTypeError, UnsupportedModelError
 from mjcbf.safety.barriers import Obstacle
 from mjcbf.safety.bounds import Bounds, action_bounds
-from mjcbf.safety.filter import Alpha, CBFFilter, FilterResult
+from mjcbf.safety.filter import (
+    MAX_PERIOD_STEPS,
+    PERIOD_STEPS_WHY,
+    Alpha,
+    CBFFilter,
+    FilterResult,
+)
 from mjcbf.safety.geometry import Robot
 from mjcbf.safety.monitor import SafetyMonitor
 from mjcbf.safety.shield import Certificate
+from mjcbf.validate import integer, require
 
 Array = NDArray[np.float64]
 
@@ -30,7 +37,8 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
     action space, ``mj_forward`` the current state, filter, step. ``info["cbf"]`` holds ``h``,
     ``V`` (min over the barriers), ``active``, ``correction``, ``feasible``, ``status``,
     ``slack``, ``nearest``, ``witness`` (its segment: robot point, obstacle point, shape (6,), at
-    the state after the step), ``nominal_action``; with the braking shield, ``info["shield"]`` holds
+    the state after the step), ``constraint_force`` (``FilterResult.constraint_force``),
+    ``nominal_action``; with the braking shield, ``info["shield"]`` holds
     its ``weight`` λ and whether the applied u is ``certified``; ``info["cost"]`` is 1.0 if V < 0
     after any physics step of this env step (V recomputed from qpos, Safety-Gymnasium's
     convention), else 0.0, or the env's own cost if that is larger (it never hides a violation
@@ -65,15 +73,16 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         self_collision: bool = False,
         joint_limits: bool = False,
     ) -> None:
+        require("env", env, gym.Env, "a gymnasium.Env (a MuJoCo env with Box actions)")
         if not isinstance(env.action_space, spaces.Box):
-            raise TypeError(
+            raise InvalidTypeError(
                 "SafeActionWrapper needs a Box action space (continuous ctrl), got "
                 f"{type(env.action_space).__name__}: {env.action_space}"
             )
         base = env.unwrapped
         model, data = getattr(base, "model", None), getattr(base, "data", None)
         if not isinstance(model, mujoco.MjModel) or not isinstance(data, mujoco.MjData):
-            raise TypeError(
+            raise InvalidTypeError(
                 "SafeActionWrapper needs a MuJoCo env (env.unwrapped.model: mujoco.MjModel, "
                 f"env.unwrapped.data: mujoco.MjData), got {type(base).__name__} with model of "
                 f"type {type(model).__name__} and data of type {type(data).__name__}"
@@ -83,6 +92,13 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
                 f"the action must be the model's ctrl: action space shape {env.action_space.shape} "
                 f"!= ({model.nu},) actuators"
             )
+        period_steps = integer(
+            "the env's frame_skip (the filter's period_steps)",
+            getattr(base, "frame_skip", 1),
+            1,
+            MAX_PERIOD_STEPS,
+            PERIOD_STEPS_WHY,
+        )
         super().__init__(env)
         self.model, self.data = model, data
         if isinstance(ctrl_bounds, str) and ctrl_bounds == "auto":
@@ -96,7 +112,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             ctrl_bounds=ctrl_bounds,
             solver=solver,
             discretization=discretization,
-            period_steps=int(getattr(base, "frame_skip", 1)),
+            period_steps=period_steps,
             shield=shield,
             robot=robot,
             self_collision=self_collision,
@@ -111,21 +127,33 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             joint_limits=joint_limits,
         )
         self.last_result: FilterResult | None = None
-        self._step_min_V = np.inf
-        self._watching = False  # True once V is measured after every physics step
+        # V after every physics step: shared by the watcher and every (shallow) copy of this
+        # wrapper, so that a copy reads what the env's physics steps measured
+        self.steps = StepRecorder(self.monitor, data)
         self._watch_physics_steps(base)
 
     def _watch_physics_steps(self, base: Any) -> None:
-        """Measure V after every physics step of Gymnasium's ``MujocoEnv`` (frame skip > 1)."""
+        """Measure V after every physics step of Gymnasium's ``MujocoEnv``; an env that steps
+        its physics otherwise is accepted only if it steps once per env step (checked at every
+        step), since then V after the step is V after its only physics step."""
         if getattr(base, "_step_mujoco_simulation", None) is None:
+            frame_skip = getattr(base, "frame_skip", 1)
+            if frame_skip != 1:
+                raise UnsupportedModelError(
+                    f"{type(base).__name__} has frame_skip={frame_skip!r} but is not a Gymnasium "
+                    "MujocoEnv, so the wrapper cannot measure V after each of its physics steps "
+                    "(a violation between them would go uncounted); derive the env from "
+                    "gymnasium.envs.mujoco.MujocoEnv (its _step_mujoco_simulation is watched) or "
+                    "step one physics step per env step"
+                )
             return
-        base._step_mujoco_simulation = _PhysicsStepWatcher(self, base)
-        self._watching = True
+        base._step_mujoco_simulation = _PhysicsStepWatcher(self.steps, base)
+        self.steps.watched = True
 
     def record_V(self) -> None:
         """Fold V of the current physics state into this env step's worst V (the watcher's
         hook, after every physics step)."""
-        self._step_min_V = min(self._step_min_V, self.monitor.distance(self.data))
+        self.steps.record()
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         """Reset the env and the filter's memory of its previous answer."""
@@ -168,7 +196,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
 
     def start_step(self) -> None:
         """Start measuring V for the env step about to be simulated (before ``env.step``)."""
-        self._step_min_V = np.inf
+        self.steps.start()
 
     def step_info(
         self, nominal_action: Array, env_info: dict[str, Any] | None = None
@@ -178,8 +206,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         ``info["cost"]`` never hides a violation: it is the maximum of the wrapper's own
         measurement and the env's own ``cost`` in ``env_info`` (the env's info of this step),
         which stays under ``info["env_cost"]``."""
-        if not self._watching:
-            self._step_min_V = self.monitor.distance(self.data)
+        min_V = self.steps.finish()
         result = self.last_result
         if result is None:
             raise RuntimeError("step_info() needs filter_action() first")
@@ -193,9 +220,10 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             "slack": result.slack,
             "nearest": result.nearest,
             "witness": self.cbf.nearest_segment(self.data),
+            "constraint_force": result.constraint_force,
             "nominal_action": nominal_action,
         }
-        cost = 1.0 if self._step_min_V < 0.0 else 0.0
+        cost = 1.0 if min_V < 0.0 else 0.0
         info: dict[str, Any] = {"cbf": cbf, "cost": cost}
         if env_info is not None and "cost" in env_info:
             env_cost = float(env_info["cost"])
@@ -216,12 +244,51 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         return obs, reward, terminated, truncated, {**info, **self.step_info(nominal, info)}
 
 
+class StepRecorder:
+    """The least V [m] over the physics steps of one env step, recomputed from the state after
+    each (``SafetyMonitor``: MuJoCo's geometry, not the filter's belief).
+
+    ``watched``: a watcher records after every physics step; otherwise ``finish`` measures the
+    state after the env step. Either way ``finish`` refuses (``UnsupportedModelError``) an env
+    step whose simulated time shows more physics steps than were measured: a violation between
+    them would go uncounted."""
+
+    def __init__(self, monitor: SafetyMonitor, data: mujoco.MjData) -> None:
+        self.monitor, self.data = monitor, data
+        self.watched = False
+        self.min_V = np.inf
+        self._time = 0.0  # data.time at the start of the env step [s]
+        self._count = 0  # physics steps measured in this env step
+
+    def start(self) -> None:
+        self.min_V, self._count = np.inf, 0
+        self._time = float(self.data.time)
+
+    def record(self) -> None:
+        self.min_V = min(self.min_V, self.monitor.distance(self.data))
+        self._count += 1
+
+    def finish(self) -> float:
+        """The step's least V [m]."""
+        if not self.watched:
+            self.record()
+        elapsed = float(self.data.time) - self._time
+        if elapsed > (self._count + 0.5) * float(self.monitor.model.opt.timestep):
+            raise UnsupportedModelError(
+                f"the env step simulated {elapsed!r} s, more than the {self._count} physics "
+                "step(s) after which V was measured; the wrapper watches "
+                "gymnasium.envs.mujoco.MujocoEnv's _step_mujoco_simulation, so step the physics "
+                "through it (do_simulation), or step one physics step per env step"
+            )
+        return self.min_V
+
+
 class _PhysicsStepWatcher:
     """Stands in for ``MujocoEnv._step_mujoco_simulation``: the physics steps one at a time, V
     measured after each. A class rather than a closure so that the wrapped env pickles."""
 
-    def __init__(self, wrapper: SafeActionWrapper, base: Any) -> None:
-        self.wrapper, self.base = wrapper, base
+    def __init__(self, steps: StepRecorder, base: Any) -> None:
+        self.steps, self.base = steps, base
         # another watcher already installed on this env (a second wrapper) stays in the chain
         self.inner: Callable[[Any, int], None] | None = base.__dict__.get("_step_mujoco_simulation")
 
@@ -231,4 +298,4 @@ class _PhysicsStepWatcher:
                 self.inner(ctrl, 1)
             else:
                 type(self.base)._step_mujoco_simulation(self.base, ctrl, 1)
-            self.wrapper.record_V()
+            self.steps.record()

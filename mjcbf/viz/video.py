@@ -22,11 +22,12 @@ video never sits in memory (:func:`render_frames` does hold all frames: use it f
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import shutil
 import unicodedata
-from collections.abc import Iterator, Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -420,7 +421,11 @@ def recording(run: AnyRun) -> Recording:
 
 # --- the renderer of one run -------------------------------------------------------------------
 class _Replay:
-    """One mujoco.Renderer and MjData for one recording, reused for all its frames."""
+    """One mujoco.Renderer and MjData for one recording, reused for all its frames.
+
+    The renderer (made last in the constructor) holds a GL context and its buffers until
+    :meth:`close`; use the replay as a context manager.
+    """
 
     def __init__(self, rec: Recording, width: int, height: int, quality: bool) -> None:
         gl.require_rendering()
@@ -452,10 +457,6 @@ class _Replay:
                     setattr(self.camera, key, value)
                 elif key == "lookat":
                     self.camera.lookat[:] = value
-        self.renderer = mujoco.Renderer(model, height=height, width=width)
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(quality)
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = bool(quality)
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False  # the model has none
         mujoco.mj_forward(model, self.data)
         self.trail = (
             None
@@ -486,9 +487,21 @@ class _Replay:
         self._trail_draw = ImageDraw.Draw(self._trail_mask)
         self._trail_row = -1  # last trajectory row drawn into the trail mask
         self._trail_pixels = np.zeros(0, dtype=np.intp)  # flat indices of the trail's pixels
+        # last, so that nothing above can fail with a GL context made and not yet closed
+        self.renderer = mujoco.Renderer(model, height=height, width=width)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(quality)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = bool(quality)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False  # the model has none
 
     def close(self) -> None:
+        """Free the renderer's GL context and buffers (idempotent)."""
         self.renderer.close()
+
+    def __enter__(self) -> _Replay:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def _same_pose(self, row: int) -> bool:
         """Row ``row`` shows what the last rendered row shows (q within ``_SAME_POSE``, the same
@@ -610,17 +623,19 @@ class _Replay:
 
 def _iter_frames(
     runs: Sequence[AnyRun], fps: float, width: int, height: int, quality: bool, progress: bool
-) -> Iterator[Frame]:
-    """Frames of one run, or of several side by side (same frame times, each its own panel)."""
+) -> Generator[Frame, None, None]:
+    """Frames of one run, or of several side by side (same frame times, each its own panel).
+
+    The renderers are made at the first frame and closed when the generator ends, fails or is
+    closed (``close()``: a consumer that stops early should close it, as :func:`_write` does).
+    """
     fps = check_fps(fps)
     width, height = check_frame_size(width, height)
     n = max(frame_count(run, fps) for run in runs)
     rows = [frame_rows(run, fps, n) for run in runs]
     recordings = [recording(run) for run in runs]
-    replays: list[_Replay] = []
-    try:
-        for rec in recordings:
-            replays.append(_Replay(rec, width, height, quality))
+    with contextlib.ExitStack() as stack:
+        replays = [stack.enter_context(_Replay(rec, width, height, quality)) for rec in recordings]
         label = " | ".join(rec.label for rec in recordings)
         for i in tqdm(range(n), desc=f"render {label}", unit="frame", disable=not progress):
             panels = [
@@ -635,9 +650,6 @@ def _iter_frames(
             for panel in panels[:-1]:
                 panel[:, -2:] = _EDGE_RGB
             yield np.concatenate(panels, axis=1)
-    finally:
-        for replay in replays:
-            replay.close()
 
 
 def render_frames(
@@ -670,13 +682,18 @@ def render_frames(
     return np.stack(frames)
 
 
-def _write(frames: Iterator[Frame], path: Path, shape: tuple[int, int], fps: float) -> Path:
-    ffmpeg_path()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    args = ["-preset", _PRESET, "-crf", str(_CRF), "-movflags", "+faststart"]
-    with mediapy.VideoWriter(path, shape, fps=fps, codec="h264", ffmpeg_args=args) as writer:
-        for frame in frames:
-            writer.add_image(frame)
+def _write(
+    frames: Generator[Frame, None, None], path: Path, shape: tuple[int, int], fps: float
+) -> Path:
+    """Encode ``frames`` into ``path``; ``frames`` is closed (its renderers with it) however this
+    ends, also when the encoder fails mid-way."""
+    with contextlib.closing(frames):
+        ffmpeg_path()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        args = ["-preset", _PRESET, "-crf", str(_CRF), "-movflags", "+faststart"]
+        with mediapy.VideoWriter(path, shape, fps=fps, codec="h264", ffmpeg_args=args) as writer:
+            for frame in frames:
+                writer.add_image(frame)
     return path
 
 

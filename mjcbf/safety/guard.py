@@ -1,0 +1,125 @@
+"""The checks of every filter call that are not about safety: whose data it is, which thread.
+
+A filter owns scratch data (``MjData`` copies for the one-period prediction and the braking
+rollout, the solver's workspace) and the state of its last answer. So:
+
+- it answers for its own model only: ``data`` of another model (another robot, or the same one
+  compiled again with other parameters) is refused. The model is compared by identity, which
+  costs one pointer comparison; a model equal in every quantity the filter reads (the copy in a
+  pickled or deep-copied env) is accepted once and then known by identity too;
+- one call at a time: a call that starts while another thread is inside the same filter raises
+  ``ConcurrentUseError`` instead of sharing the scratch (which gave wrong answers and crashes).
+  Calls from different threads one after the other are fine. Give each thread its own filter
+  (the vector wrappers build one per sub-env).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import mujoco
+import numpy as np
+
+from mjcbf.errors import ConcurrentUseError, InvalidParameterError, InvalidTypeError
+
+_SIZES = ("nq", "nv", "nu", "na", "nbody", "njnt", "ngeom", "nsite", "nmocap", "neq", "nsensor")
+_ARRAYS = (
+    "body_parentid",
+    "body_mass",
+    "body_pos",
+    "body_quat",
+    "body_ipos",
+    "body_iquat",
+    "body_inertia",
+    "jnt_type",
+    "jnt_axis",
+    "jnt_range",
+    "dof_damping",
+    "dof_armature",
+    "dof_frictionloss",
+    "geom_type",
+    "geom_size",
+    "geom_pos",
+    "geom_quat",
+    "site_pos",
+    "actuator_trntype",
+    "actuator_trnid",
+    "actuator_gear",
+    "actuator_gainprm",
+    "actuator_biasprm",
+    "actuator_ctrlrange",
+    "actuator_forcerange",
+)
+
+
+def require_model(model: object) -> mujoco.MjModel:
+    """``model`` if it is a ``mujoco.MjModel``, else ``InvalidTypeError`` (before any MuJoCo call
+    could meet it)."""
+    if not isinstance(model, mujoco.MjModel):
+        raise InvalidTypeError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
+    return model
+
+
+def same_model(a: mujoco.MjModel, b: mujoco.MjModel) -> bool:
+    """Whether two models agree in every size and quantity the filter reads (kinematics,
+    inertia, geoms, actuators, options): the same robot, e.g. a pickled copy."""
+    if a is b:
+        return True
+    if any(getattr(a, s) != getattr(b, s) for s in _SIZES):
+        return False
+    if a.opt.timestep != b.opt.timestep or not np.array_equal(a.opt.gravity, b.opt.gravity):
+        return False
+    return all(np.array_equal(getattr(a, k), getattr(b, k)) for k in _ARRAYS)
+
+
+class ModelCheck:
+    """Refuses ``MjData`` of another model (``InvalidParameterError``) and non-``MjData``
+    (``InvalidTypeError``); the filter's model by identity, an equal copy once compared."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.model = model
+        self._copy = model  # an equal model met before (a pickled copy), else the model
+
+    def __call__(self, data: mujoco.MjData) -> None:
+        model = getattr(data, "model", None)
+        if model is self.model or model is self._copy:
+            return
+        if not isinstance(data, mujoco.MjData) or not isinstance(model, mujoco.MjModel):
+            raise InvalidTypeError(
+                f"data must be the mujoco.MjData of the filter's model, got {type(data).__name__}"
+            )
+        if not same_model(self.model, model):
+            raise InvalidParameterError(
+                "data belongs to another model than the filter's (its sizes or parameters "
+                f"differ: nq {model.nq} vs {self.model.nq}, nv {model.nv} vs {self.model.nv}, "
+                f"nu {model.nu} vs {self.model.nu}, ngeom {model.ngeom} vs {self.model.ngeom}); "
+                "build a filter for that model"
+            )
+        self._copy = model
+
+    def __getstate__(self) -> dict[str, object]:
+        return {"model": self.model, "_copy": self.model}
+
+
+class OneCallAtATime:
+    """A non-blocking lock: ``enter`` raises ``ConcurrentUseError`` while another thread is
+    inside; pickles and deep-copies as a fresh, free lock."""
+
+    __slots__ = ("_lock",)
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+
+    def __reduce__(self) -> tuple[type[OneCallAtATime], tuple[()]]:
+        return (OneCallAtATime, ())
+
+    def enter(self) -> None:
+        if not self._lock.acquire(blocking=False):
+            raise ConcurrentUseError(
+                "this CBFFilter is in use by another thread: a filter keeps scratch data and "
+                "its last answer, so it serves one call at a time; give each thread (each "
+                "worker, each env) a filter of its own"
+            )
+
+    def exit(self) -> None:
+        self._lock.release()
