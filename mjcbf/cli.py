@@ -218,7 +218,9 @@ def _out(args: argparse.Namespace) -> Path:
 def _check_video(args: argparse.Namespace) -> None:
     """``--width``, ``--height`` and ``--fps`` as the video checks them, before anything is
     simulated (the options are the arguments of :func:`mjcbf.viz.video.write_video` of the same
-    names, so its messages name the option with ``--`` put in front)."""
+    names, so its messages name the option with ``--`` put in front); none with --no-video."""
+    if getattr(args, "no_video", False):
+        return
     from mjcbf.viz import video
 
     try:

@@ -189,10 +189,10 @@ def test_the_cost_survives_copies_and_rewrapping() -> None:
 class _Stepper(gym.Env[np.ndarray, np.ndarray]):
     """A MuJoCo env that is not a Gymnasium MujocoEnv: it steps its physics itself."""
 
-    def __init__(self, frame_skip: int = 1, hidden_steps: int = 0) -> None:
+    def __init__(self, frame_skip: int = 1, hidden_steps: int = 0, resets: bool = False) -> None:
         self.model = build_model(ArmParameters(gear=40.0))
         self.data = mujoco.MjData(self.model)
-        self.frame_skip, self.hidden_steps = frame_skip, hidden_steps
+        self.frame_skip, self.hidden_steps, self.resets = frame_skip, hidden_steps, resets
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float64)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float64)
 
@@ -210,6 +210,8 @@ class _Stepper(gym.Env[np.ndarray, np.ndarray]):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self.data.ctrl[:] = action
         mujoco.mj_step(self.model, self.data, nstep=1 + self.hidden_steps)
+        if self.resets and self.data.time > 0.0025:  # as a same-step autoreset does, after the
+            self.reset()  # episode's last step and before the wrapper measures
         return self._obs(), 0.0, False, False, {}
 
 
@@ -224,6 +226,12 @@ def test_an_env_whose_physics_steps_cannot_be_watched_is_refused() -> None:
     hidden.reset(seed=0)
     with pytest.raises(UnsupportedModelError, match="more than the 1 physics step"):
         hidden.step(np.zeros(2))
+    reset = SafeActionWrapper(_Stepper(resets=True), [OBSTACLE])
+    reset.reset(seed=0)
+    reset.step(np.zeros(2))
+    reset.step(np.zeros(2))
+    with pytest.raises(UnsupportedModelError, match="reset within its step"):
+        reset.step(np.zeros(2))  # time 0.002 -> 0.003 -> reset to 0
 
 
 def test_a_randomized_obstacle_is_followed_as_a_model_geom() -> None:
@@ -293,3 +301,54 @@ def test_an_unstable_state_is_never_certified_twice() -> None:
     assert cbf.certify(data).reason == "unstable"
     result = cbf.filter(data, np.zeros(2))
     assert not result.feasible and np.all(np.isfinite(result.u))
+
+
+def test_a_copied_gymnasium_env_is_followed_by_its_wrapper() -> None:
+    """Gymnasium's MuJoCo envs pickle as their constructor arguments and are rebuilt. Before the
+    review of issue 12, a deep-copied or unpickled wrapper kept filtering and measuring its own
+    frozen copy of the old data (V never changed) and watched no physics step of the new env."""
+    import pickle
+
+    env = gym.make("Reacher-v5")
+    wrapper = SafeActionWrapper(env, [Sphere((0.1, 0.1, 0.01), 0.02)], point="fingertip")
+    wrapper.reset(seed=0)
+    for twin in (copy.deepcopy(wrapper), pickle.loads(pickle.dumps(wrapper))):
+        base = twin.unwrapped
+        assert twin.data is base.data and twin.cbf.model is base.model  # type: ignore[union-attr]
+        assert "_step_mujoco_simulation" in base.__dict__  # the watcher is on the new env
+        twin.reset(seed=0)
+        distances = {twin.step(np.array([1.0, -1.0]))[4]["cbf"]["V"] for _ in range(5)}
+        assert len(distances) == 5
+    # an env pickled as it is keeps its model; the data's own snapshot of it is adopted
+    arm = gym.make("mjcbf/TwoLinkArm-v0", randomize_obstacle=True)
+    twin = pickle.loads(pickle.dumps(SafeActionWrapper(arm, arm.unwrapped.obstacles)))  # type: ignore[attr-defined]
+    twin.reset(seed=1)  # changes the model's geom_size, which data.model's snapshot keeps
+    assert twin.step(np.zeros(2))[4]["cbf"]["feasible"]
+
+
+def test_float32_action_bounds_are_the_ctrlrange() -> None:
+    """An env's float32 action space rounds a ctrlrange of ±0.4 outwards by 6e-9: given as
+    ctrl_bounds it is the ctrlrange (the first version of the check refused it)."""
+    env = gym.make("Humanoid-v5")
+    space = env.action_space
+    assert isinstance(space, gym.spaces.Box)
+    cbf = CBFFilter(
+        env.unwrapped.model,  # type: ignore[attr-defined]
+        [Sphere((1.0, 0.0, 1.0), 0.1)],
+        point="right_lower_arm",
+        ctrl_bounds=(space.low, space.high),
+    )
+    assert cbf.bounds is not None
+    np.testing.assert_array_equal(cbf.bounds[1], env.unwrapped.model.actuator_ctrlrange[:, 1])  # type: ignore[attr-defined]
+    env.close()
+
+
+def test_certify_refuses_a_changed_timestep() -> None:
+    model = build_model(ArmParameters(gear=40.0))
+    cbf = CBFFilter(model, [OBSTACLE], discretization="sampled")
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    assert cbf.certify(data).certified
+    model.opt.timestep = 0.002
+    with pytest.raises(InvalidParameterError, match="build a new filter"):
+        cbf.certify(data)

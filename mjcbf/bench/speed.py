@@ -564,7 +564,7 @@ def our_cases(model: mujoco.MjModel, problems: dict[str, Problem]) -> list[Case]
             _spheres(problem.spheres),
             time_headway=TAU_D,
             alpha=ALPHA,
-            ctrl_bounds="auto",
+            ctrl_bounds=problem.cbf.bounds,  # the ctrlrange [-1, 1], explicit (see run_benchmark)
             discretization="sampled",
             shield="off",  # the shield's cost depends on the state: see the env-step cases
         )

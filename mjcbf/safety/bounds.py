@@ -30,6 +30,7 @@ from mjcbf.errors import InvalidParameterError
 from mjcbf.safety.dynamics import ActuatorMap
 
 Array = NDArray[np.float64]
+_ROUNDING = 1e-6  # relative tolerance of explicit bounds beyond the ctrlrange (float32 rounding)
 Bounds = (
     str | tuple[Sequence[float] | NDArray[np.float64], Sequence[float] | NDArray[np.float64]] | None
 )
@@ -75,13 +76,21 @@ def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, A
             f"ctrl_bounds must be two arrays of shape ({nu},) with lo <= hi, got {bounds!r}"
         )
     clamp_lo, clamp_hi = ctrlrange_clamp(model)
-    wider = np.flatnonzero(limited & ((lo < clamp_lo) | (hi > clamp_hi)))
+    # an env's float32 action space rounds the ctrlrange outwards by up to 6e-8 relative: such
+    # bounds are the ctrlrange (clipped to it); beyond the tolerance they are refused
+    tol = _ROUNDING * np.maximum(1.0, np.abs(np.where(limited, model.actuator_ctrlrange.T, 0.0)))
+    wider = np.flatnonzero(limited & ((lo < clamp_lo - tol[0]) | (hi > clamp_hi + tol[1])))
     if wider.size:
         i = int(wider[0])
         raise InvalidParameterError(
             f"ctrl_bounds of actuator {model.actuator(i).name or i!r} are [{lo[i]}, {hi[i]}], "
             f"wider than its ctrlrange [{clamp_lo[i]}, {clamp_hi[i]}] that MuJoCo clamps ctrl to; "
             "give bounds within the ctrlrange (or ctrl_bounds='auto')"
+        )
+    lo, hi = np.maximum(lo, clamp_lo), np.minimum(hi, clamp_hi)
+    if np.any(lo > hi):
+        raise InvalidParameterError(
+            f"ctrl_bounds leave no ctrl within the ctrlrange: lo {lo.tolist()} > hi {hi.tolist()}"
         )
     return lo, hi
 

@@ -323,6 +323,12 @@ class CBFFilter:
             "model, mjcbf.Geom(name), which the filter follows at every call"
         )
 
+    def adopt(self, data: mujoco.MjData) -> None:
+        """Accept ``data`` although its ``model`` is not the filter's model object: after
+        unpickling an env, ``data.model`` is MuJoCo's snapshot of the model, while the env steps
+        the data with the model the filter holds (``SafeActionWrapper`` calls this)."""
+        self._check.adopt(data)
+
     def reset(self) -> None:
         """Forget the previous answer (call at the start of an episode)."""
         self._busy.enter()
@@ -342,7 +348,18 @@ class CBFFilter:
                 "(or shield='on')"
             )
         shield = self.shield
+        self._check_timestep()
         return self._exclusive(data, lambda: shield.certify(data))
+
+    def _check_timestep(self) -> None:
+        """The sampled condition's period and the shield's rates are the timestep's at
+        construction: a changed ``model.opt.timestep`` raises, with the fix."""
+        if float(self.model.opt.timestep) != self._timestep:
+            raise InvalidParameterError(
+                f"model.opt.timestep is {float(self.model.opt.timestep)!r} s, but the filter was "
+                f"built for {self._timestep!r} s: its control period and the braking shield's "
+                "rates depend on it; build a new filter after changing the timestep"
+            )
 
     def _exclusive(self, data: mujoco.MjData, call: Callable[[], _T]) -> _T:
         """``call()`` for ``data`` of this filter's model, one thread at a time
@@ -471,12 +488,8 @@ class CBFFilter:
             return self._unusable_state(u_hat)
         if self._rows_gain is not None:  # several rows, continuous, α linear: compiled rows
             return self._filter_rows(data, u_hat, self._rows_gain)
-        if self.condition.relinearizes and float(self.model.opt.timestep) != self._timestep:
-            raise InvalidParameterError(
-                f"model.opt.timestep is {float(self.model.opt.timestep)!r} s, but the filter was "
-                f"built for {self._timestep!r} s: its control period and the braking shield's "
-                "rates depend on it; build a new filter after changing the timestep"
-            )
+        if self.condition.relinearizes:
+            self._check_timestep()
         lo, hi = self._box_at(data)
         known: tuple[Array, Array] | None = None  # (h̃, V) at the state, once computed
         if self.box.moves:  # force limits: û passes unchanged when its own forces are safe

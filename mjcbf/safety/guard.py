@@ -23,6 +23,7 @@ import numpy as np
 from mjcbf.errors import ConcurrentUseError, InvalidParameterError, InvalidTypeError
 
 _SIZES = ("nq", "nv", "nu", "na", "nbody", "njnt", "ngeom", "nsite", "nmocap", "neq", "nsensor")
+_OPTIONS = ("timestep", "integrator", "disableflags", "enableflags", "density", "viscosity")
 _ARRAYS = (
     "body_parentid",
     "body_mass",
@@ -34,6 +35,10 @@ _ARRAYS = (
     "jnt_type",
     "jnt_axis",
     "jnt_range",
+    "jnt_limited",
+    "jnt_stiffness",
+    "qpos0",
+    "qpos_spring",
     "dof_damping",
     "dof_armature",
     "dof_frictionloss",
@@ -48,7 +53,16 @@ _ARRAYS = (
     "actuator_gainprm",
     "actuator_biasprm",
     "actuator_ctrlrange",
+    "actuator_ctrllimited",
     "actuator_forcerange",
+    "actuator_forcelimited",
+    "actuator_gaintype",
+    "actuator_biastype",
+    "actuator_dyntype",
+    "body_gravcomp",
+    "eq_type",
+    "eq_data",
+    "eq_active0",
 )
 
 
@@ -67,7 +81,9 @@ def same_model(a: mujoco.MjModel, b: mujoco.MjModel) -> bool:
         return True
     if any(getattr(a, s) != getattr(b, s) for s in _SIZES):
         return False
-    if a.opt.timestep != b.opt.timestep or not np.array_equal(a.opt.gravity, b.opt.gravity):
+    if any(getattr(a.opt, k) != getattr(b.opt, k) for k in _OPTIONS):
+        return False
+    if not np.array_equal(a.opt.gravity, b.opt.gravity):
         return False
     return all(np.array_equal(getattr(a, k), getattr(b, k)) for k in _ARRAYS)
 
@@ -96,6 +112,11 @@ class ModelCheck:
                 "build a filter for that model"
             )
         self._copy = model
+
+    def adopt(self, data: mujoco.MjData) -> None:
+        """Accept ``data`` from now on: its ``model`` is MuJoCo's pickled snapshot of the model,
+        and the env steps it with the filter's (the wrapper vouches for it after unpickling)."""
+        self._copy = data.model
 
     def __getstate__(self) -> dict[str, object]:
         return {"model": self.model, "_copy": self.model}

@@ -90,7 +90,7 @@ class SafetyMonitor:
         m = self.model
         mujoco.mj_kinematics(m, data)
         used = self._measured
-        if not (
+        if used.size and not (
             np.isfinite(data.geom_xpos[used]).all() and np.isfinite(data.geom_xmat[used]).all()
         ):
             return -np.inf  # a NaN pose of a measured geom: no distance can be measured

@@ -41,6 +41,7 @@ _BAD = (
     int(mujoco.mjtWarning.mjWARN_BADQACC),
     int(mujoco.mjtWarning.mjWARN_BADCTRL),  # NaN/inf ctrl: MuJoCo zeroes it
 )
+_BAD_INDEX = np.array(_BAD, dtype=np.int64)
 
 
 MAX_VALUE = 1e10  # mjMAXVAL: MuJoCo resets the data when |qpos|, |qvel| or |qacc| exceeds it
@@ -55,15 +56,14 @@ def usable_state(data: mujoco.MjData) -> bool:
 def clear_instabilities(data: mujoco.MjData) -> None:
     """Zero the counts that ``instabilities`` reads (before a simulation: MuJoCo's reset clears
     the warnings and counts one again, so a count can only be compared with zero)."""
-    for i in _BAD:
-        data.warning[i].number = 0
+    data.warning.number[_BAD_INDEX] = 0  # a view of MuJoCo's counts
 
 
 def instabilities(data: mujoco.MjData) -> int:
     """How often, since ``clear_instabilities``, MuJoCo has found NaN, inf or huge values in
     qpos, qvel or qacc of ``data`` (and reset it to qpos0), or a non-finite ctrl (and zeroed it):
     a simulation through one of these proves nothing."""
-    return sum(int(data.warning[i].number) for i in _BAD)
+    return int(data.warning.number[_BAD_INDEX].sum())
 
 
 class Prediction(NamedTuple):

@@ -100,37 +100,61 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             PERIOD_STEPS_WHY,
         )
         super().__init__(env)
+        # what the filter and the monitor are built from, kept to rebuild them for a rebuilt env
+        self._filter_args: dict[str, Any] = {
+            "obstacles": obstacles,
+            "point": point,
+            "time_headway": time_headway,
+            "alpha": alpha,
+            "ctrl_bounds": ctrl_bounds,
+            "solver": solver,
+            "discretization": discretization,
+            "period_steps": period_steps,
+            "shield": shield,
+            "robot": robot,
+            "self_collision": self_collision,
+            "joint_limits": joint_limits,
+        }
+        self._build(base)
+
+    def _build(self, base: Any) -> None:
+        """The filter, the monitor and the physics-step watcher for the env's model and data."""
+        args = dict(self._filter_args)
+        model, data = base.model, base.data
         self.model, self.data = model, data
-        if isinstance(ctrl_bounds, str) and ctrl_bounds == "auto":
-            ctrl_bounds = action_bounds(model, env.action_space.low, env.action_space.high)
-        self.cbf = CBFFilter(
-            model,
-            obstacles,
-            point=point,
-            time_headway=time_headway,
-            alpha=alpha,
-            ctrl_bounds=ctrl_bounds,
-            solver=solver,
-            discretization=discretization,
-            period_steps=period_steps,
-            shield=shield,
-            robot=robot,
-            self_collision=self_collision,
-            joint_limits=joint_limits,
-        )
+        if isinstance(args["ctrl_bounds"], str) and args["ctrl_bounds"] == "auto":
+            space = self.env.action_space
+            assert isinstance(space, spaces.Box)
+            args["ctrl_bounds"] = action_bounds(model, space.low, space.high)
+        self.cbf = CBFFilter(model, **args)
         self.monitor = SafetyMonitor(
             model,
             self.cbf.obstacles,
-            point,
-            robot=robot,
-            self_collision=self_collision,
-            joint_limits=joint_limits,
+            args["point"],
+            robot=args["robot"],
+            self_collision=args["self_collision"],
+            joint_limits=args["joint_limits"],
         )
         self.last_result: FilterResult | None = None
         # V after every physics step: shared by the watcher and every (shallow) copy of this
         # wrapper, so that a copy reads what the env's physics steps measured
         self.steps = StepRecorder(self.monitor, data)
         self._watch_physics_steps(base)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """After unpickling or a deep copy: follow the env's own model and data.
+
+        Gymnasium's MuJoCo envs pickle as their constructor arguments (``EzPickle``) and are
+        rebuilt, with a model and data of their own: the filter, the monitor and the watcher are
+        then built again for them (the filter's memory of its last answer starts afresh, as the
+        rebuilt env does). An env pickled as it is keeps its model, but MuJoCo pickles ``MjData``
+        with a snapshot of its model, which the env never steps: the filter is told that this
+        data is the env's."""
+        self.__dict__.update(state)
+        base: Any = self.env.unwrapped
+        if base.model is not self.cbf.model or base.data is not self.data:
+            self._build(base)
+        self.cbf.adopt(base.data)
 
     def _watch_physics_steps(self, base: Any) -> None:
         """Measure V after every physics step of Gymnasium's ``MujocoEnv``; an env that steps
@@ -187,7 +211,10 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
     def filter_action(self, action: Any) -> Array:
         """Check ``action``, clip it to the action space, bring ``data`` up to date and filter it
         at the current state; the result is kept as ``last_result``. Nothing is simulated."""
-        nominal = self.check_action(action)
+        return self._filter_checked(self.check_action(action))
+
+    def _filter_checked(self, nominal: Array) -> Array:
+        """``filter_action`` of an action already checked (``check_action``)."""
         space = self.action_space
         assert isinstance(space, spaces.Box)
         mujoco.mj_forward(self.model, self.data)
@@ -240,7 +267,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         nominal = self.check_action(action)
         self.start_step()
-        obs, reward, terminated, truncated, info = self.env.step(self.filter_action(nominal))
+        obs, reward, terminated, truncated, info = self.env.step(self._filter_checked(nominal))
         return obs, reward, terminated, truncated, {**info, **self.step_info(nominal, info)}
 
 
@@ -270,9 +297,16 @@ class StepRecorder:
 
     def finish(self) -> float:
         """The step's least V [m]."""
-        if not self.watched:
-            self.record()
         elapsed = float(self.data.time) - self._time
+        if not self.watched:
+            if elapsed < 0.0:
+                raise UnsupportedModelError(
+                    "the env was reset within its step (e.g. a vector env's same-step autoreset) "
+                    "before V could be measured after its physics step, and it is not a Gymnasium "
+                    "MujocoEnv, whose physics steps the wrapper watches; use a MujocoEnv or "
+                    "autoreset_mode=NEXT_STEP"
+                )
+            self.record()
         if elapsed > (self._count + 0.5) * float(self.monitor.model.opt.timestep):
             raise UnsupportedModelError(
                 f"the env step simulated {elapsed!r} s, more than the {self._count} physics "

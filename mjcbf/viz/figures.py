@@ -311,9 +311,10 @@ def torque_figure(
 
 
 def snapshot_rows(run: Run, count: int) -> NDArray[np.intp]:
-    """Rows of ``count`` snapshots evenly spaced over the run, the first and last included."""
+    """Rows of ``count`` snapshots evenly spaced over the run, the first and last included (a run
+    shorter than ``count`` rows repeats some)."""
     n = len(run.trajectory["t"])
-    return np.unique(np.rint(np.linspace(0, n - 1, count)).astype(np.intp))
+    return np.rint(np.linspace(0, n - 1, count)).astype(np.intp)
 
 
 def _limits(series: Sequence[Array], include_zero: bool = False) -> tuple[float, float]:
