@@ -64,6 +64,8 @@ bench: setup
 	$(PY) -m mjcbf.cli bench violations --suite wholebody --env mjcbf/Arm7-v0 --robot link1 \
 	  --obstacle obstacle --self-collision --joint-limits --episodes 1000 --duration 2 --force \
 	  --out benchmarks/results/wholebody-self-limits
+	$(PY) -m mjcbf.cli bench soak --steps 1000000 --arm7-fraction 0.2 --episode-steps 2000 \
+	  --render-every 10 --rss-every 1000 --seed 0 --force --out benchmarks/results/soak
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache

@@ -173,11 +173,12 @@ BENCHES = [
     ["bench", "violations", "--suite", "certified", "--quick", "--quiet", "--no-plots"],
     ["bench", "violations", "--suite", "wholebody", "--quick", "--quiet", "--no-plots"],
     ["bench", "rl", "--timesteps", "64", "--n-steps", "64", "--seeds", "1", "--quiet"],
+    ["bench", "soak", "--steps", "10", "--quiet"],
 ]
 
 
 @pytest.mark.parametrize(
-    "argv", BENCHES, ids=["speed", "violations", "certified", "wholebody", "rl"]
+    "argv", BENCHES, ids=["speed", "violations", "certified", "wholebody", "rl", "soak"]
 )
 def test_every_bench_refuses_a_non_empty_out(
     argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]

@@ -20,6 +20,7 @@ from mjcbf.envs.model import ArmParameters, build_model
 from mjcbf.envs.two_link_arm import TwoLinkArmEnv
 from mjcbf.errors import (
     FrozenAttributeError,
+    InvalidActionError,
     InvalidParameterError,
     InvalidTypeError,
     MjcbfError,
@@ -352,3 +353,17 @@ def test_certify_refuses_a_changed_timestep() -> None:
     model.opt.timestep = 0.002
     with pytest.raises(InvalidParameterError, match="build a new filter"):
         cbf.certify(data)
+
+
+def test_a_nominal_ctrl_mujoco_would_zero_is_refused() -> None:
+    """MuJoCo zeroes a ctrl beyond ±1e10 (mjMAXVAL): before, an unbounded filter passed
+    û = (1e300, -1e300) as "nominal" and feasible, and the sampled one predicted with zeros."""
+    free = build_model(ArmParameters(ctrl_limited=False, gravity=9.81))
+    data = mujoco.MjData(free)
+    data.qpos[:], data.qvel[:] = (-np.pi / 2 - 0.3, 0.1), (1.0, 0.0)
+    mujoco.mj_forward(free, data)
+    for kwargs in ({}, {"discretization": "sampled"}, {"obstacles": [OBSTACLE, OBSTACLE]}):
+        obstacles = kwargs.pop("obstacles", [OBSTACLE])
+        cbf = CBFFilter(free, obstacles, ctrl_bounds=None, **kwargs)  # type: ignore[arg-type]
+        with pytest.raises(InvalidActionError, match=r"within ±1e\+10 \(MuJoCo zeroes"):
+            cbf.filter(data, np.array([1e300, -1e300]))

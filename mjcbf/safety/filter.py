@@ -52,7 +52,7 @@ from mjcbf.safety.qp import (
     project_halfspace_box,
     row_slack,
 )
-from mjcbf.safety.sampled import OnePeriodPrediction, usable_state
+from mjcbf.safety.sampled import MAX_VALUE, OnePeriodPrediction, usable_state
 from mjcbf.safety.shield import BrakingShield, Certificate, ShieldResult
 from mjcbf.validate import choice, flag, integer, pair, positive, text, texts
 
@@ -477,13 +477,11 @@ class CBFFilter:
     def _filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
         u_hat = np.array(u_nominal, dtype=np.float64)  # a copy: results never alias the input
         if u_hat.shape != (self.nu,):
-            raise InvalidActionError(
-                f"u_nominal must be {self.nu} finite numbers, got {np.asarray(u_nominal)!r}"
-            )
+            raise InvalidActionError(_bad_nominal(self.nu, np.asarray(u_nominal)))
         if self._gain is not None:  # the paper's case: one row, α linear, solved exactly
             return self._filter_one_row(data, u_hat, self._gain)  # checks finiteness itself
-        if not np.isfinite(u_hat).all():
-            raise InvalidActionError(f"u_nominal must be {self.nu} finite numbers, got {u_hat!r}")
+        if not (np.abs(u_hat) <= MAX_VALUE).all():
+            raise InvalidActionError(_bad_nominal(self.nu, u_hat))
         if not self._finite_state(data):
             return self._unusable_state(u_hat)
         if self._rows_gain is not None:  # several rows, continuous, α linear: compiled rows
@@ -608,7 +606,7 @@ class CBFFilter:
             p, dyn.jacs, data.qvel, dyn.sol, *self._compiled, self.tau_d, gain, u_hat, self._box, u
         )
         if code == 2:
-            raise InvalidActionError(f"u_nominal must be {self.nu} finite numbers, got {u_hat!r}")
+            raise InvalidActionError(_bad_nominal(self.nu, u_hat))
         if not (math.isfinite(correction) and math.isfinite(h)):  # a non-finite state
             return self._unusable_state(u_hat)
         feasible = code == 0 and V >= 0.0  # already inside: the guarantee is already lost
@@ -671,6 +669,14 @@ class CBFFilter:
         if _nominal_is_safe(qp):
             return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
         return solver.solve(qp)
+
+
+def _bad_nominal(nu: int, u_hat: Array) -> str:
+    """The message for a nominal ctrl MuJoCo would not apply."""
+    return (
+        f"u_nominal must be {nu} finite numbers within ±{MAX_VALUE:g} (MuJoCo zeroes a larger "
+        f"ctrl), got {u_hat!r}"
+    )
 
 
 def _result(u_hat: Array, solution: Solution, h: float, V: float) -> FilterResult:

@@ -225,10 +225,10 @@ def filter_one_row(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, 
     """The paper's filter in one call: the row (Eqs. 8-13) with α(h̃) = γ h̃, then the exact
     projection (Eqs. 14-15) into ``u``, inside ``box`` (shape (2, nu): lo, hi) unless its first
     entry is NaN. Returns (code, slack, ‖u − û‖, h̃, V): code 0 feasible, 1 infeasible, 2 û not
-    finite (nothing computed)."""
+    a ctrl MuJoCo applies (NaN, or beyond ±1e10, mjMAXVAL; nothing computed)."""
     nu = u_hat.shape[0]
     for i in range(nu):
-        if not math.isfinite(u_hat[i]):
+        if not abs(u_hat[i]) <= 1e10:
             return 2, 0.0, 0.0, 0.0, 0.0
     v, jdq, JMinvc = np.empty(3), np.empty(3), np.empty(3)
     JMinvB = np.empty((3, nu))
