@@ -52,7 +52,7 @@ from mjcbf.safety.qp import (
     project_halfspace_box,
     row_slack,
 )
-from mjcbf.safety.sampled import MAX_VALUE, OnePeriodPrediction, usable_state
+from mjcbf.safety.sampled import MAX_VALUE, OnePeriodPrediction
 from mjcbf.safety.shield import BrakingShield, Certificate, ShieldResult
 from mjcbf.validate import choice, flag, integer, pair, positive, text, texts
 
@@ -533,10 +533,9 @@ class CBFFilter:
     def _finite_state(self, data: mujoco.MjData) -> bool:
         """qpos and qvel hold numbers MuJoCo accepts (``usable_state``), the mocap poses (moved
         obstacles) finite numbers only."""
-        finite = usable_state(data)
-        if finite and self.model.nmocap:
-            finite = bool(np.isfinite(data.mocap_pos).all() and np.isfinite(data.mocap_quat).all())
-        return finite
+        return bool(
+            kernels.usable(data.qpos, data.qvel, data.mocap_pos, data.mocap_quat, MAX_VALUE)
+        )
 
     def _unusable_state(self, u_hat: Array) -> FilterResult:
         """A state with NaN or inf in it: nothing can be certified; the best effort is û clipped

@@ -310,3 +310,21 @@ def min_distance(p, kinds, geoms, dims, sizes):
         V, _ = _surface(p, kinds[i], geoms[i], dims[i], sizes[i], n)
         best = min(best, V)
     return best
+
+
+@njit(cache=True, nogil=True)
+def usable(qpos, qvel, mocap_pos, mocap_quat, bound):
+    """|qpos|, |qvel| ≤ ``bound`` (NaN is not) and the mocap poses finite."""
+    for x in qpos:
+        if not abs(x) <= bound:
+            return False
+    for x in qvel:
+        if not abs(x) <= bound:
+            return False
+    for x in mocap_pos.flat:
+        if not math.isfinite(x):
+            return False
+    for x in mocap_quat.flat:
+        if not math.isfinite(x):
+            return False
+    return True

@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from mjcbf.safety import kernels
 from mjcbf.safety.bounds import ctrlrange_clamp
 from mjcbf.safety.geometry import Clearance
 
@@ -47,10 +48,13 @@ _BAD_INDEX = np.array(_BAD, dtype=np.int64)
 MAX_VALUE = 1e10  # mjMAXVAL: MuJoCo resets the data when |qpos|, |qvel| or |qacc| exceeds it
 
 
+_NO_MOCAP = np.zeros(0)
+
+
 def usable_state(data: mujoco.MjData) -> bool:
     """qpos and qvel are numbers MuJoCo accepts (within ±``MAX_VALUE``; NaN is not): its next
     ``mj_step`` from any other state resets the data to qpos0, so nothing can be said of it."""
-    return bool(np.all(np.abs(data.qpos) <= MAX_VALUE) and np.all(np.abs(data.qvel) <= MAX_VALUE))
+    return bool(kernels.usable(data.qpos, data.qvel, _NO_MOCAP, _NO_MOCAP, MAX_VALUE))
 
 
 def clear_instabilities(data: mujoco.MjData) -> None:
