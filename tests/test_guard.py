@@ -190,10 +190,13 @@ def test_the_cost_survives_copies_and_rewrapping() -> None:
 class _Stepper(gym.Env[np.ndarray, np.ndarray]):
     """A MuJoCo env that is not a Gymnasium MujocoEnv: it steps its physics itself."""
 
-    def __init__(self, frame_skip: int = 1, hidden_steps: int = 0, resets: bool = False) -> None:
+    def __init__(
+        self, frame_skip: int = 1, hidden_steps: int = 0, resets_after: float | None = None
+    ) -> None:
         self.model = build_model(ArmParameters(gear=40.0))
         self.data = mujoco.MjData(self.model)
-        self.frame_skip, self.hidden_steps, self.resets = frame_skip, hidden_steps, resets
+        self.frame_skip, self.hidden_steps = frame_skip, hidden_steps
+        self.resets_after = resets_after  # [s] reset within the step once data.time passes it
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float64)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float64)
 
@@ -211,8 +214,8 @@ class _Stepper(gym.Env[np.ndarray, np.ndarray]):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self.data.ctrl[:] = action
         mujoco.mj_step(self.model, self.data, nstep=1 + self.hidden_steps)
-        if self.resets and self.data.time > 0.0025:  # as a same-step autoreset does, after the
-            self.reset()  # episode's last step and before the wrapper measures
+        if self.resets_after is not None and self.data.time > self.resets_after:
+            self.reset()  # as a same-step autoreset does, before the wrapper measures
         return self._obs(), 0.0, False, False, {}
 
 
@@ -227,12 +230,17 @@ def test_an_env_whose_physics_steps_cannot_be_watched_is_refused() -> None:
     hidden.reset(seed=0)
     with pytest.raises(UnsupportedModelError, match="more than the 1 physics step"):
         hidden.step(np.zeros(2))
-    reset = SafeActionWrapper(_Stepper(resets=True), [OBSTACLE])
+    reset = SafeActionWrapper(_Stepper(resets_after=0.0025), [OBSTACLE])
     reset.reset(seed=0)
     reset.step(np.zeros(2))
     reset.step(np.zeros(2))
     with pytest.raises(UnsupportedModelError, match="reset within its step"):
         reset.step(np.zeros(2))  # time 0.002 -> 0.003 -> reset to 0
+    # an episode of one step: time 0 -> 0.001 -> 0, so no time has passed (second review)
+    single = SafeActionWrapper(_Stepper(resets_after=0.0), [OBSTACLE])
+    single.reset(seed=0)
+    with pytest.raises(UnsupportedModelError, match="reset within its step"):
+        single.step(np.zeros(2))
 
 
 def test_a_randomized_obstacle_is_followed_as_a_model_geom() -> None:
@@ -367,3 +375,22 @@ def test_a_nominal_ctrl_mujoco_would_zero_is_refused() -> None:
         cbf = CBFFilter(free, obstacles, ctrl_bounds=None, **kwargs)  # type: ignore[arg-type]
         with pytest.raises(InvalidActionError, match=r"within ±1e\+10 \(MuJoCo zeroes"):
             cbf.filter(data, np.array([1e300, -1e300]))
+
+
+def test_states_and_answers_mujoco_would_not_apply_are_never_feasible() -> None:
+    """Second review of issue 12: the paper's one-row path certified a state beyond mjMAXVAL
+    (MuJoCo resets it at its next step), and an unbounded filter called an answer beyond ±1e10
+    (MuJoCo zeroes that ctrl) feasible."""
+    bounded = build_model(ArmParameters(gravity=9.81))
+    data = mujoco.MjData(bounded)
+    data.qpos[:] = (1e11, 0.0)
+    mujoco.mj_forward(bounded, data)
+    result = CBFFilter(bounded, [OBSTACLE]).filter(data, np.zeros(2))
+    assert not result.feasible and np.all(np.isfinite(result.u))
+    free = build_model(ArmParameters(gravity=9.81, ctrl_limited=False))
+    data = mujoco.MjData(free)
+    data.qpos[:], data.qvel[:] = (1.96246118, 1.05488025), (1.83365453, 1.70285831)
+    mujoco.mj_forward(free, data)
+    cbf = CBFFilter(free, [OBSTACLE], ctrl_bounds=None)
+    result = cbf.filter(data, np.array([9.30350705e9, 6.23573370e9]))
+    assert np.max(np.abs(result.u)) > 1e10 and not result.feasible

@@ -523,8 +523,8 @@ class CBFFilter:
         h, V = headways
         if not (np.isfinite(solution.u).all() and np.isfinite(h).all() and np.isfinite(V).all()):
             return self._unusable_state(u_hat)  # values beyond float range
-        if not V.min() >= 0.0:  # already inside: the guarantee is already lost
-            solution = solution._replace(feasible=False)
+        if not (V.min() >= 0.0 and _applicable(solution.u)):  # already inside, or a ctrl
+            solution = solution._replace(feasible=False)  # MuJoCo would zero: no guarantee
         result = _result(u_hat, solution, float(np.min(h)), float(np.min(V)))
         self._nearest = int(np.argmin(V))
         result = result._replace(nearest=self.clearance.names[self._nearest])
@@ -576,7 +576,7 @@ class CBFFilter:
         """The QP's answer through the braking shield (``mjcbf.safety.shield``)."""
         assert self.shield is not None
         shielded = self.shield.shield(data, result.u)
-        if not np.isfinite(shielded.u).all():  # a braking plan beyond float range
+        if not _applicable(shielded.u):  # a braking plan beyond what MuJoCo applies
             self.shield.forget()
             return self._unusable_state(u_hat)
         outside = result.V >= 0.0  # from inside an obstacle nothing is guaranteed
@@ -599,6 +599,8 @@ class CBFFilter:
     def _filter_one_row(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
         """The hot path: MuJoCo queries, then one compiled kernel for the row and projection."""
         dyn = cast(PointDynamics, self.dynamics)  # the compiled paths: a point (constructor)
+        if not kernels.usable(data.qpos, data.qvel, _NONE, _NONE, MAX_VALUE):
+            return self._unusable_state(u_hat)  # MuJoCo's next step would reset this state
         p = dyn.prepare(data)
         u = np.empty(self.nu)
         code, slack, correction, h, V = kernels.filter_one_row(
@@ -608,7 +610,8 @@ class CBFFilter:
             raise InvalidActionError(_bad_nominal(self.nu, u_hat))
         if not (math.isfinite(correction) and math.isfinite(h)):  # a non-finite state
             return self._unusable_state(u_hat)
-        feasible = code == 0 and V >= 0.0  # already inside: the guarantee is already lost
+        # already inside: the guarantee is already lost; a ctrl MuJoCo would zero is no answer
+        feasible = code == 0 and V >= 0.0 and _applicable(u)
         active = correction > 0.0
         return FilterResult(
             u=u,
@@ -635,8 +638,8 @@ class CBFFilter:
         if not (np.isfinite(L).all() and np.isfinite(b).all()):
             return self._unusable_state(u_hat)  # values beyond float range
         solution = self._solve_rows(QP(u_nominal=u_hat, L=L, b=b, lo=lo, hi=hi), self._qp_solver)
-        if not V.min() >= 0.0:  # already inside: the guarantee is already lost
-            solution = solution._replace(feasible=False)
+        if not (V.min() >= 0.0 and _applicable(solution.u)):  # already inside, or a ctrl
+            solution = solution._replace(feasible=False)  # MuJoCo would zero: no guarantee
         result = _result(u_hat, solution, float(h.min()), float(V.min()))
         self._nearest = int(np.argmin(V))
         return result._replace(nearest=self.clearance.names[self._nearest])
@@ -668,6 +671,14 @@ class CBFFilter:
         if _nominal_is_safe(qp):
             return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
         return solver.solve(qp)
+
+
+_NONE = np.zeros(0)
+
+
+def _applicable(u: Array) -> bool:
+    """u is a ctrl MuJoCo applies: within ±``MAX_VALUE`` (it zeroes a larger one)."""
+    return bool(kernels.usable(u, _NONE, _NONE, _NONE, MAX_VALUE))
 
 
 def _bad_nominal(nu: int, u_hat: Array) -> str:

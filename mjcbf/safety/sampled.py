@@ -148,6 +148,7 @@ class OnePeriodPrediction:
             u = u_ref.copy()
             u[i] += step
             h, V = self._simulate(u)
-            dh[:, i] = (h - h0) / step
-            dV[:, i] = (V - V0) / step
+            with np.errstate(invalid="ignore", over="ignore"):  # an unstable period: −inf rows
+                dh[:, i] = (h - h0) / step
+                dV[:, i] = (V - V0) / step
         return Prediction(h=h0, dh_du=dh, V=V0, dV_du=dV)

@@ -298,8 +298,9 @@ class StepRecorder:
     def finish(self) -> float:
         """The step's least V [m]."""
         elapsed = float(self.data.time) - self._time
+        dt = float(self.monitor.model.opt.timestep)
         if not self.watched:
-            if elapsed < 0.0:
+            if not elapsed > 0.5 * dt:  # no physics step to be seen: reset back within the step
                 raise UnsupportedModelError(
                     "the env was reset within its step (e.g. a vector env's same-step autoreset) "
                     "before V could be measured after its physics step, and it is not a Gymnasium "
@@ -307,7 +308,7 @@ class StepRecorder:
                     "autoreset_mode=NEXT_STEP"
                 )
             self.record()
-        if elapsed > (self._count + 0.5) * float(self.monitor.model.opt.timestep):
+        if elapsed > (self._count + 0.5) * dt:
             raise UnsupportedModelError(
                 f"the env step simulated {elapsed!r} s, more than the {self._count} physics "
                 "step(s) after which V was measured; the wrapper watches "
