@@ -180,13 +180,16 @@ class CBFFilter:
             them is kept out of every obstacle (``mjcbf.safety.geometry``). Not both.
         time_headway: τ_d of Eq. 8 [s] (1.8 in the paper).
         alpha: Gain γ of α(h̃) = γ h̃ [1/s], or an extended class-K callable.
-        ctrl_bounds: "auto" (the model's ctrlrange where limited), None, or (lo, hi).
+        ctrl_bounds: "auto" (the model's ctrlrange where limited), None (unbounded: only on a
+            model whose actuators MuJoCo does not clamp, e.g. ``ArmParameters(ctrl_limited=
+            False)``), or (lo, hi) within the ctrlrange.
         solver: "auto" (closed form for one row, DAQP otherwise), "osqp" (one persistent,
             warm-started OSQP problem), or any solver name qpsolvers knows (rebuilt each call).
         discretization: "continuous" (the paper's condition dh̃/dt + α(h̃) ≥ 0 at the sample) or
             "sampled" (h̃(x_{k+1}(u)) ≥ h̃ − T α(h̃) on MuJoCo's own prediction of the next
             control period, see ``mjcbf.safety.sampled``).
-        period_steps: Physics steps per control period T (the env's frame skip), for "sampled".
+        period_steps: Physics steps per control period T (the env's frame skip), for "sampled";
+            at most ``MAX_PERIOD_STEPS`` (10⁴: each call simulates the period).
         shield: The braking shield of ``mjcbf.safety.shield``: "auto" (on when the
             discretization is "sampled" and ctrl is bounded: the answer is moved towards a
             braking controller whenever the state it leads to could not be braked to rest
