@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import datetime as _dt
 import gc
 import io
@@ -217,13 +218,18 @@ def make_problems(model: mujoco.MjModel) -> dict[str, Problem]:
     """P1 (one sphere, unbounded), P2 (one sphere + ctrl box), P8 (eight spheres + ctrl box)."""
     from mjcbf.safety.filter import CBFFilter
 
+    # P1 is unbounded (ctrl_bounds=None), which needs actuators that MuJoCo does not clamp: the
+    # same model with ctrllimited off (its data: state_data(problem.cbf.model, ...))
+    free = copy.copy(model)
+    free.actuator_ctrllimited[:] = 0
+
     def cbf(spec: tuple[tuple[tuple[float, float], float], ...], bounded: bool) -> Any:
         return CBFFilter(
-            model,
+            model if bounded else free,
             _spheres(spec),
             time_headway=TAU_D,
             alpha=ALPHA,
-            ctrl_bounds=(-np.ones(model.nu), np.ones(model.nu)) if bounded else None,
+            ctrl_bounds="auto" if bounded else None,
             discretization="continuous",
         )
 
@@ -542,7 +548,7 @@ def our_cases(model: mujoco.MjModel, problems: dict[str, Problem]) -> list[Case]
     u = np.array(U_NOMINAL)
     cases: list[Case] = []
     for key, problem in problems.items():
-        data = state_data(model, Q0, QD0)
+        data = state_data(problem.cbf.model, Q0, QD0)
         result = problem.cbf.filter(data, u)
         if not (result.active and result.feasible):
             raise RuntimeError(f"{key}: the benchmark state must be active and feasible: {result}")
@@ -564,7 +570,7 @@ def our_cases(model: mujoco.MjModel, problems: dict[str, Problem]) -> list[Case]
             _spheres(problem.spheres),
             time_headway=TAU_D,
             alpha=ALPHA,
-            ctrl_bounds=problem.cbf.bounds,  # the ctrlrange [-1, 1], explicit (see run_benchmark)
+            ctrl_bounds="auto",
             discretization="sampled",
             shield="off",  # the shield's cost depends on the state: see the env-step cases
         )
@@ -582,7 +588,7 @@ def our_cases(model: mujoco.MjModel, problems: dict[str, Problem]) -> list[Case]
         )
     for key in ("P1", "P8"):
         problem = problems[key]
-        data = state_data(model, Q0, QD0)
+        data = state_data(problem.cbf.model, Q0, QD0)
         cases.append(
             Case(
                 f"build_qp_{key}",
@@ -699,7 +705,7 @@ def build_peers(
         diffs, n_active = [], 0
         try:
             for q, qd, u in states:
-                data = state_data(model, q, qd)
+                data = state_data(cbf.model, q, qd)
                 ours = cbf.filter(data, u)
                 if not ours.feasible:
                     continue
@@ -726,7 +732,7 @@ def build_peers(
         info = dict(spec.info)
         if spec.kind == "cbfpy":
             z0 = np.concatenate([Q0, QD0])
-            data0 = state_data(model, Q0, QD0)
+            data0 = state_data(cbf.model, Q0, QD0)
             qp0, _ = cbf.build_qp(data0, u0)
             G, h = peer.qp_data(z0, u0)
             m = qp0.b.size
@@ -736,7 +742,7 @@ def build_peers(
             fn: Callable[[], Any] = partial(peer.filter, z0, u0)
             info["timed"] = "CBF.safety_filter(z, û) (jitted) + np.asarray of the answer"
         else:
-            data = state_data(model, Q0, QD0)
+            data = state_data(cbf.model, Q0, QD0)
             fn = partial(_solve_with_peer, peer, cbf, data, u0)
             info["timed"] = "CBFFilter.build_qp (our MuJoCo rows) + the peer's solve"
         agreement.append(record)
@@ -1250,13 +1256,11 @@ def settings_from(args: argparse.Namespace) -> Settings:
 
 def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True) -> dict[str, Any]:
     """Set up every case, measure them side by side, and return the results (JSON-ready)."""
-    from mjcbf.envs import ArmParameters, build_model
+    from mjcbf.envs import build_model
 
     t_start = time.perf_counter()
     machine = machine_info()
-    # MuJoCo does not clamp ctrl here, so that P1 may be unbounded (ctrl_bounds=None); P2 and
-    # P8 bound it to the asset's ctrlrange [-1, 1] explicitly
-    model = build_model(ArmParameters(ctrl_limited=False))
+    model = build_model()
     problems = make_problems(model)
     if progress:
         print("setting up cases ...", file=sys.stderr, flush=True)
@@ -1299,9 +1303,9 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
         if env.wrapped:
             record["info"]["filter_active_fraction"] = env.active / max(1, env.steps)
 
-    data = state_data(model, Q0, QD0)
     answers = {}
     for key, problem in problems.items():
+        data = state_data(problem.cbf.model, Q0, QD0)
         res = problem.cbf.filter(data, np.array(U_NOMINAL))
         qp, _ = problem.cbf.build_qp(data, np.array(U_NOMINAL))
         norms = np.linalg.norm(qp.L, axis=1)

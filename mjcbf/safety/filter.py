@@ -392,7 +392,12 @@ class CBFFilter:
         """The witness segment (robot point, obstacle point) [m], at the state of ``data`` (after
         ``mj_kinematics``), of the barrier that was nearest at the last call (shape (6,); NaN for
         a joint limit)."""
-        return self._exclusive(data, lambda: self.clearance.segment(data, self._nearest))
+        self._check(data)
+        self._busy.enter()
+        try:
+            return self.clearance.segment(data, self._nearest)
+        finally:
+            self._busy.exit()
 
     def _headways(self, data: mujoco.MjData) -> tuple[Array, Array]:
         """(h̃, V) of every barrier at the current state, without the rows' L and a."""
@@ -602,15 +607,16 @@ class CBFFilter:
     def _filter_one_row(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
         """The hot path: MuJoCo queries, then one compiled kernel for the row and projection."""
         dyn = cast(PointDynamics, self.dynamics)  # the compiled paths: a point (constructor)
-        if not kernels.usable(data.qpos, data.qvel, _NONE, _NONE, MAX_VALUE):
-            return self._unusable_state(u_hat)  # MuJoCo's next step would reset this state
         p = dyn.prepare(data)
         u = np.empty(self.nu)
         code, slack, correction, h, V = kernels.filter_one_row(
-            p, dyn.jacs, data.qvel, dyn.sol, *self._compiled, self.tau_d, gain, u_hat, self._box, u
-        )
+            p, dyn.jacs, data.qpos, data.qvel, dyn.sol, *self._compiled, self.tau_d, gain, u_hat,
+            self._box, u,
+        )  # fmt: skip
         if code == 2:
             raise InvalidActionError(_bad_nominal(self.nu, u_hat))
+        if code == 3:
+            return self._unusable_state(u_hat)  # MuJoCo's next step would reset this state
         if not (math.isfinite(correction) and math.isfinite(h)):  # a non-finite state
             return self._unusable_state(u_hat)
         # already inside: the guarantee is already lost; a ctrl MuJoCo would zero is no answer

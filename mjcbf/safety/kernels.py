@@ -221,15 +221,20 @@ def cbf_rows(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, L, b, 
 
 
 @njit(cache=True, nogil=True)
-def filter_one_row(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, u_hat, box, u):
+def filter_one_row(
+    p, jacs, qpos, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, u_hat, box, u
+):
     """The paper's filter in one call: the row (Eqs. 8-13) with α(h̃) = γ h̃, then the exact
     projection (Eqs. 14-15) into ``u``, inside ``box`` (shape (2, nu): lo, hi) unless its first
     entry is NaN. Returns (code, slack, ‖u − û‖, h̃, V): code 0 feasible, 1 infeasible, 2 û not
-    a ctrl MuJoCo applies (NaN, or beyond ±1e10, mjMAXVAL; nothing computed)."""
+    a ctrl MuJoCo applies (NaN, or beyond ±1e10, mjMAXVAL), 3 a state MuJoCo would reset (qpos
+    or qvel NaN or beyond ±1e10); nothing computed for 2 and 3."""
     nu = u_hat.shape[0]
     for i in range(nu):
         if not abs(u_hat[i]) <= 1e10:
             return 2, 0.0, 0.0, 0.0, 0.0
+    if not usable(qpos, qvel, qpos[:0], qvel[:0], 1e10):
+        return 3, 0.0, 0.0, 0.0, 0.0
     v, jdq, JMinvc = np.empty(3), np.empty(3), np.empty(3)
     JMinvB = np.empty((3, nu))
     L, a, h, V = np.empty((1, nu)), np.empty(1), np.empty(1), np.empty(1)

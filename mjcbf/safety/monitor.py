@@ -97,11 +97,11 @@ class SafetyMonitor:
         worst = np.inf
         if self.robot is None:
             p = np.asarray(data.site_xpos[self.id] if self.kind == "site" else data.xpos[self.id])
-            if not np.isfinite(p).all():
-                return -np.inf
-            if self.python:
+            if self.python:  # a NaN p gives NaN: unmeasurable, caught at the end
                 worst = min(worst, float(kernels.min_distance(p, *self._packed)))
             if self.geoms:
+                if not np.isfinite(p).all():
+                    return -np.inf
                 from mjcbf.safety.shapes import point_geom_distance
 
                 for g in self.geoms:

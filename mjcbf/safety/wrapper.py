@@ -122,9 +122,13 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         args = dict(self._filter_args)
         model, data = base.model, base.data
         self.model, self.data = model, data
+        space = self.env.action_space
+        assert isinstance(space, spaces.Box)
+        # the action space, read once (a Wrapper's action_space walks the chain at every use)
+        self._shape: tuple[int, ...] = space.shape
+        self._low = np.asarray(space.low, dtype=np.float64)
+        self._high = np.asarray(space.high, dtype=np.float64)
         if isinstance(args["ctrl_bounds"], str) and args["ctrl_bounds"] == "auto":
-            space = self.env.action_space
-            assert isinstance(space, spaces.Box)
             args["ctrl_bounds"] = action_bounds(model, space.low, space.high)
         self.cbf = CBFFilter(model, **args)
         self.monitor = SafetyMonitor(
@@ -197,10 +201,10 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             arr = np.asarray(action, dtype=np.float64)
         except (TypeError, ValueError) as err:
             raise InvalidActionError(f"action must be numeric, got {action!r}") from err
-        shape = self.action_space.shape
+        shape = self._shape
         if arr.shape != shape:
             raise InvalidActionError(f"action must have shape {shape}, got shape {arr.shape}")
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             raise InvalidActionError(f"action must be finite (no NaN or inf), got {arr.tolist()}")
         return arr
 
@@ -215,10 +219,8 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
 
     def _filter_checked(self, nominal: Array) -> Array:
         """``filter_action`` of an action already checked (``check_action``)."""
-        space = self.action_space
-        assert isinstance(space, spaces.Box)
         mujoco.mj_forward(self.model, self.data)
-        self.last_result = self.cbf.filter(self.data, np.clip(nominal, space.low, space.high))
+        self.last_result = self.cbf.filter(self.data, np.clip(nominal, self._low, self._high))
         return self.last_result.u
 
     def start_step(self) -> None:
