@@ -423,15 +423,11 @@ def plot_min_V(
     rows: Sequence[dict[str, Any]], records: Sequence[dict[str, Any]], path: Any
 ) -> None:
     """Per case and filter: the distribution of each episode's min V (symlog axis)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # an Agg canvas on save; pyplot's state untouched
 
     keys = list(dict.fromkeys(r["case"] for r in rows))
-    fig, axes = plt.subplots(
-        1, len(keys), figsize=(3.2 * len(keys), 3.6), sharey=True, squeeze=False
-    )
+    fig = Figure(figsize=(3.2 * len(keys), 3.6))
+    axes = fig.subplots(1, len(keys), sharey=True, squeeze=False)
     for ax, key in zip(axes[0], keys, strict=True):
         data = [
             [r["min_V_m"] for r in records if r["case"] == key and r["filter"] == f]
@@ -448,7 +444,6 @@ def plot_min_V(
     fig.suptitle("Certified starts: each episode's closest approach (min over physics steps)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> int:

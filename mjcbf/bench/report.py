@@ -259,12 +259,11 @@ def _families(rows: Sequence[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]
 
 def plot_vs_period(rows: Sequence[dict[str, Any]], path: Path) -> None:
     """Violation rate (with 95 % CI) and max penetration depth against the control period."""
-    import matplotlib
+    from matplotlib.figure import Figure  # an Agg canvas on save; pyplot's state untouched
+    from matplotlib.ticker import ScalarFormatter
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_rate, ax_depth) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    ax_rate, ax_depth = fig.subplots(1, 2)
     families = _families(rows)
     styles = ["-", "--", "-.", ":", (0, (5, 1)), (0, (3, 1, 1, 1))]
     for i, (family, rs) in enumerate(families.items()):
@@ -285,21 +284,17 @@ def plot_vs_period(rows: Sequence[dict[str, Any]], path: Path) -> None:
     for ax in (ax_rate, ax_depth):
         ax.set_xscale("log")
         ax.set_xticks(sorted({r["period_ms"] for r in rows}))
-        ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.get_xaxis().set_major_formatter(ScalarFormatter())
         ax.grid(True, alpha=0.3)
     ax_rate.legend(fontsize=8)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def plot_min_V_histogram(
     rows: Sequence[dict[str, Any]], runs: Sequence[dict[str, Any]], path: Path
 ) -> None:
     """Histogram of each episode's min V, one panel per control period, one line per family."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # an Agg canvas on save; pyplot's state untouched
 
     periods = sorted({r["period_ms"] for r in rows})
     min_V: dict[str, list[float]] = {}
@@ -307,9 +302,8 @@ def plot_min_V_histogram(
         min_V.setdefault(run["config"], []).append(run["min_V_m"])
     lo, hi = -0.25, 0.5
     edges = np.linspace(lo, hi, 61)
-    fig, axes = plt.subplots(
-        1, len(periods), figsize=(3.4 * len(periods) + 1, 3.6), sharey=True, squeeze=False
-    )
+    fig = Figure(figsize=(3.4 * len(periods) + 1, 3.6))
+    axes = fig.subplots(1, len(periods), sharey=True, squeeze=False)
     for ax, period in zip(axes[0], periods, strict=True):
         at_period = [r for r in rows if r["period_ms"] == period]
         for i, r in enumerate(at_period):
@@ -329,7 +323,6 @@ def plot_min_V_histogram(
     axes[0][-1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _describe(results: dict[str, Any]) -> list[str]:

@@ -447,12 +447,10 @@ def markdown(results: dict[str, Any]) -> str:
 
 def plot(runs: Sequence[dict[str, Any]], path: Path) -> None:
     """Return (mean over 20 episodes) and cumulative violating physics steps against timesteps."""
-    import matplotlib
+    from matplotlib.figure import Figure  # an Agg canvas on save; pyplot's state untouched
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_r, ax_v) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    fig = Figure(figsize=(11, 4), layout="constrained")
+    ax_r, ax_v = fig.subplots(1, 2)
     for run in runs:
         c = run["curve"]
         t, r = np.asarray(c["timesteps"]), np.asarray(c["return"])
@@ -473,7 +471,6 @@ def plot(runs: Sequence[dict[str, Any]], path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1160,14 +1160,12 @@ def render_markdown(results: dict[str, Any]) -> str:
 
 def plot(results: dict[str, Any], path: Path) -> None:
     """Horizontal bars of the median time of every case [µs], p99 as a tick, log scale."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # an Agg canvas on save; pyplot's state untouched
 
     cases = results["cases"]
     colors = {"mujoco": "#7f7f7f", "ours": "#1f77b4", "peer": "#d62728", "env": "#2ca02c"}
-    fig, ax = plt.subplots(figsize=(10, 0.32 * len(cases) + 1.5))
+    fig = Figure(figsize=(10, 0.32 * len(cases) + 1.5))
+    ax = fig.subplots()
     y = np.arange(len(cases))[::-1]
     med = [c["median_us"] for c in cases]
     ax.barh(y, med, color=[colors[c["group"]] for c in cases])
@@ -1184,7 +1182,6 @@ def plot(results: dict[str, Any], path: Path) -> None:
     ax.grid(axis="x", which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def print_summary(results: dict[str, Any]) -> None:

@@ -1,0 +1,96 @@
+"""The braking shield on the certified suite's episodes (``mjcbf.bench.certified``): no violation
+under torque limits from certified starts, on our arm and on Reacher-v5, and forward invariance
+along a closed loop. Kept apart from tests/test_shield.py so that the product's tests import no
+benchmark code."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from mjcbf import SafeActionWrapper
+from mjcbf.bench import certified
+
+
+def start_model_dt(env_name: str) -> float:
+    """The physics timestep of a benchmark env [s]: 1 ms for the arm, 10 ms for Reacher-v5."""
+    return 0.01 if env_name == "reacher" else 0.001
+
+
+@pytest.mark.parametrize(
+    ("env_name", "period_ms"), [("arm", 20), ("arm", 5), ("reacher", 20)], ids=str
+)
+def test_adversarial_episodes_from_certified_starts_never_enter(
+    env_name: str, period_ms: int
+) -> None:
+    """Full episodes (1 s, random and adversarial at full ctrl) from certified starts: V ≥ 0 at
+    every physics step (recomputed from qpos), no infeasible step."""
+    case = certified.Case(env_name, period_ms)
+    for index in range(4):  # 2 random, 2 adversarial
+        start = certified.draw_start(case, seed=7, index=index, duration=1.0)
+        run = certified.run_episode(start, "sampled+limits", duration=1.0)
+        assert run["physics_steps"] == round(1.0 / float(start_model_dt(env_name)))
+        assert run["violation_steps"] == 0, run
+        assert run["min_V_m"] >= 0.0
+        assert run["infeasible_steps"] == 0, run
+
+
+def test_without_the_shield_the_same_episode_enters() -> None:
+    """The episode the quick benchmark found: the sampled-data filter without the shield enters
+    (the QP runs out of torque), with the shield it stays out."""
+    case = certified.Case("arm", 20)
+    found = None
+    for index in range(12):
+        start = certified.draw_start(case, seed=0, index=index, duration=1.0)
+        if certified.run_episode(start, "sampled", duration=1.0)["violation_steps"] > 0:
+            found = start
+            break
+    assert found is not None, "no episode where the unshielded filter violates"
+    shielded = certified.run_episode(found, "sampled+limits", duration=1.0)
+    assert shielded["violation_steps"] == 0 and shielded["infeasible_steps"] == 0
+
+
+def test_certified_states_stay_certified_along_the_closed_loop() -> None:
+    """Forward invariance, sampled: after every shielded env step the state is certified again
+    (an adversarial episode of the benchmark in which the shield acts)."""
+    start = certified.draw_start(certified.Case("arm", 20), seed=0, index=1, duration=1.0)
+    assert start.policy == "adversarial"
+    env = certified.make_env(start.case, start.gravity)
+    wrapper = SafeActionWrapper(env, start.spheres(), shield="on")
+    wrapper.reset(seed=1)
+    env.set_state(np.array(start.qpos), np.array(start.qvel))
+    assert wrapper.certify().certified
+    policy = certified.nominal_policy(start, env, "end_effector")
+    acted = 0
+    for k in range(50):
+        mujoco.mj_forward(env.model, env.data)
+        _, _, _, _, info = wrapper.step(policy(0.02 * k, env.data))
+        assert info["cbf"]["feasible"] and info["cost"] == 0.0
+        acted += info["shield"]["weight"] > 0.0
+        assert info["shield"]["certified"] == info["cbf"]["feasible"]
+        assert wrapper.certify().certified
+    assert acted > 0  # the shield did act on this run
+
+
+def test_certified_suite_writes_rows_with_the_documented_keys(tmp_path: Path) -> None:
+    import json
+
+    from mjcbf.cli import main
+
+    out = tmp_path / "certified"
+    argv = ["bench", "violations", "--suite", "certified", "--quick", "--quiet", "--no-plots"]
+    assert main([*argv, "--envs", "reacher", "arm", "--periods", "20", "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["schema"] == certified.SCHEMA
+    rows = {(r["case"], r["filter"]): r for r in results["rows"]}
+    assert set(rows) == {(c, f) for c in ("arm/20ms", "reacher/20ms") for f in certified.FILTERS}
+    for case in ("arm/20ms", "reacher/20ms"):
+        shielded = rows[(case, "sampled+limits")]
+        assert shielded["episodes"] == 4 and shielded["violation_steps"] == 0
+        assert shielded["infeasible_steps"] == 0 and 0.0 < shielded["start_acceptance"] <= 1.0
+        assert shielded["filter_over_env_step"] > 0.0
+        assert rows[(case, "none")]["intervention_rate"] is None
+    assert "sampled-data + limits" in (out / "results.md").read_text()
