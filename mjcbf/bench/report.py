@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from mjcbf.bench.machine import cpu_model, usable_cores
 from mjcbf.errors import MjcbfError
@@ -203,6 +204,11 @@ class FilterTally:
             "infeasible_steps": self.infeasible,
             "correction_sum": self.correction,
         }
+
+
+def percentile_us(ns: NDArray[np.int64], q: float) -> float | None:
+    """The q-th percentile [µs] of times in nanoseconds, or None when there are none."""
+    return float(np.percentile(ns, q)) / 1e3 if ns.size else None
 
 
 def fmt(value: float | None, spec: str, scale: float = 1.0) -> str:

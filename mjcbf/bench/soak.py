@@ -62,7 +62,7 @@ from mjcbf.bench.options import (
     output_folder,
     positive_int,
 )
-from mjcbf.bench.report import code_info, fmt, machine_info, table
+from mjcbf.bench.report import code_info, fmt, machine_info, percentile_us, table
 from mjcbf.errors import InvalidParameterError, MjcbfError
 from mjcbf.policies import Policy, adversarial_policy, random_policy
 from mjcbf.safety.geometry import Geom, Subtree, resolve_robot
@@ -355,8 +355,8 @@ class Track:
             "frames_rendered": self.frames,
             "render_s": self.render_s,
             **self.tally.record(),
-            "step_us_median": _percentile_us(ns, 50),
-            "step_us_p99": _percentile_us(ns, 99),
+            "step_us_median": percentile_us(ns, 50),
+            "step_us_p99": percentile_us(ns, 99),
             "step_s_total": float(ns.sum()) / 1e9,
         }
 
@@ -384,10 +384,6 @@ def render_round(track: Track, kind: str) -> int:
     finally:
         env.close()
     return frames
-
-
-def _percentile_us(ns: NDArray[np.int64], q: float) -> float | None:
-    return float(np.percentile(ns, q)) / 1e3 if ns.size else None
 
 
 @dataclass(frozen=True)
@@ -488,8 +484,8 @@ def soak(settings: Settings, progress: bool = False) -> dict[str, Any]:
     }
     total["render_rounds"] = sum(sum(e["render_rounds"].values()) for e in envs)
     total["min_V_m"] = min((e["min_V_m"] for e in envs if e["min_V_m"] is not None), default=None)
-    total["step_us_median"] = _percentile_us(all_ns, 50)
-    total["step_us_p99"] = _percentile_us(all_ns, 99)
+    total["step_us_median"] = percentile_us(all_ns, 50)
+    total["step_us_p99"] = percentile_us(all_ns, 99)
     total["steps_per_s_wall"] = done / wall if wall > 0 else None
     return {
         "wall_time_s": wall,

@@ -57,7 +57,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.bench.report import FilterTally, fmt, table
+from mjcbf.bench.report import FilterTally, fmt, percentile_us, table
 from mjcbf.errors import InvalidParameterError, MjcbfError
 from mjcbf.policies import HOLD, Policy, action_box, adversarial_policy, random_policy
 from mjcbf.safety.geometry import Geom, Subtree, resolve_robot, self_collision_pairs
@@ -172,10 +172,6 @@ class GroundTruth:
         return v_obstacle, float(v_self), v_limit
 
 
-def _percentile_us(ns: NDArray[np.int64], q: float) -> float | None:
-    return float(np.percentile(ns, q)) / 1e3 if ns.size else None
-
-
 def simulate(
     env: Any,
     wrapper: SafeActionWrapper | None,
@@ -218,8 +214,8 @@ def simulate(
         else int(np.count_nonzero(v_limit < 0.0)),
         "limit_min_distance": None if not truth.joint_limits else float(v_limit.min()),
         **{k: (v if wrapper is not None else None) for k, v in tally.record().items()},
-        "filter_us_median": _percentile_us(filter_ns, 50),
-        "filter_us_p99": _percentile_us(filter_ns, 99),
+        "filter_us_median": percentile_us(filter_ns, 50),
+        "filter_us_p99": percentile_us(filter_ns, 99),
     }
     return record, filter_ns
 
@@ -329,7 +325,7 @@ def aggregate(
     n_ctrl = sum(r["control_steps"] for r in runs)
     adversarial = [r for e, r in zip(episodes, runs, strict=True) if e["policy"] == "adversarial"]
     active = _sum(runs, "active_steps")
-    filter_us = _percentile_us(filter_ns, 50) if filtered else None
+    filter_us = percentile_us(filter_ns, 50) if filtered else None
     self_steps, limit_steps = (
         _sum(runs, "self_violation_steps"),
         _sum(runs, "limit_violation_steps"),
@@ -373,7 +369,7 @@ def aggregate(
         if filtered
         else None,
         "filter_us_median": filter_us,
-        "filter_us_p99": _percentile_us(filter_ns, 99) if filtered else None,
+        "filter_us_p99": percentile_us(filter_ns, 99) if filtered else None,
         "env_step_us_median": env_step_us,
         "filter_over_env_step": filter_us / env_step_us if filter_us is not None else None,
         "start_acceptance": len(episodes) / sum(e["tries"] for e in episodes),

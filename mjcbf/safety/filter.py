@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import NamedTuple, TypeVar, cast
+from typing import NamedTuple, cast
 
 import mujoco
 import numpy as np
@@ -40,7 +40,7 @@ from mjcbf.safety.geometry import (
     resolve_robot,
     self_collision_pairs,
 )
-from mjcbf.safety.guard import ModelCheck, OneCallAtATime, require_model
+from mjcbf.safety.guard import ModelCheck, OneCallAtATime
 from mjcbf.safety.qp import (
     QP,
     DaqpQP,
@@ -52,9 +52,9 @@ from mjcbf.safety.qp import (
     project_halfspace_box,
     row_slack,
 )
-from mjcbf.safety.sampled import MAX_VALUE, OnePeriodPrediction
+from mjcbf.safety.sampled import MAX_VALUE, OnePeriodPrediction, usable_state
 from mjcbf.safety.shield import BrakingShield, Certificate, ShieldResult
-from mjcbf.validate import choice, flag, integer, pair, positive, text, texts
+from mjcbf.validate import choice, flag, integer, pair, positive, require, text, texts
 
 Array = NDArray[np.float64]
 Alpha = float | Callable[[float], float]
@@ -70,7 +70,6 @@ PERIOD_STEPS_WHY = (
 )
 _BOUNDS_VALID = "'auto', None or (lo, hi): two arrays of real numbers [ctrl units]"
 _ALPHA_VALID = "a gain > 0 [1/s] (a finite number) or an extended class-K callable"
-_T = TypeVar("_T")
 _RELINEARIZE = 1e-3  # [ctrl units] re-linearize the sampled-data rows when u moved further
 
 
@@ -215,7 +214,8 @@ class CBFFilter:
         self_collision: bool = False,
         joint_limits: bool = False,
     ) -> None:
-        self.model = require_model(model)
+        require("model", model, mujoco.MjModel, "a mujoco.MjModel")
+        self.model = model
         self._obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
         self._check = ModelCheck(model)  # data of this model only (mjcbf.safety.guard)
         self._busy = OneCallAtATime()  # one call at a time: the scratch data is shared
@@ -334,13 +334,10 @@ class CBFFilter:
 
     def reset(self) -> None:
         """Forget the previous answer (call at the start of an episode)."""
-        self._busy.enter()
-        try:
+        with self._busy:
             self._last_u = None
             if self.shield is not None:
                 self.shield.forget()
-        finally:
-            self._busy.exit()
 
     def certify(self, data: mujoco.MjData) -> Certificate:
         """Whether the state of ``data`` is in the braking shield's certified set (its braking
@@ -350,9 +347,10 @@ class CBFFilter:
                 "certify() needs the braking shield: discretization='sampled' with bounded ctrl "
                 "(or shield='on')"
             )
-        shield = self.shield
         self._check_timestep()
-        return self._exclusive(data, lambda: shield.certify(data))
+        self._check(data)
+        with self._busy:
+            return self.shield.certify(data)
 
     def _check_timestep(self) -> None:
         """The sampled condition's period and the shield's rates are the timestep's at
@@ -364,20 +362,12 @@ class CBFFilter:
                 "rates depend on it; build a new filter after changing the timestep"
             )
 
-    def _exclusive(self, data: mujoco.MjData, call: Callable[[], _T]) -> _T:
-        """``call()`` for ``data`` of this filter's model, one thread at a time
-        (``mjcbf.safety.guard``)."""
-        self._check(data)
-        self._busy.enter()
-        try:
-            return call()
-        finally:
-            self._busy.exit()
-
     def rows(self, data: mujoco.MjData) -> list[BarrierRow]:
         """The barrier rows (L, a, h̃, V) at the current state (valid after ``mj_forward``): one
         per barrier (``self.clearance.names``)."""
-        return self._exclusive(data, lambda: self._rows(data))
+        self._check(data)
+        with self._busy:
+            return self._rows(data)
 
     def _rows(self, data: mujoco.MjData) -> list[BarrierRow]:
         if self._packed is not None:
@@ -393,11 +383,8 @@ class CBFFilter:
         ``mj_kinematics``), of the barrier that was nearest at the last call (shape (6,); NaN for
         a joint limit)."""
         self._check(data)
-        self._busy.enter()
-        try:
+        with self._busy:
             return self.clearance.segment(data, self._nearest)
-        finally:
-            self._busy.exit()
 
     def _headways(self, data: mujoco.MjData) -> tuple[Array, Array]:
         """(h̃, V) of every barrier at the current state, without the rows' L and a."""
@@ -420,9 +407,9 @@ class CBFFilter:
         """Eq. 15 at the current state, as values (nothing is solved); also (h̃, V) at the state.
 
         See :meth:`_build_qp`; ``data`` must be of this filter's model."""
-        return self._exclusive(
-            data, lambda: self._build_qp(data, u_nominal, u_ref, headways, box=box)
-        )
+        self._check(data)
+        with self._busy:
+            return self._build_qp(data, u_nominal, u_ref, headways, box=box)
 
     def _build_qp(
         self,
@@ -472,11 +459,8 @@ class CBFFilter:
         of this filter's model. One call at a time: a call while another thread is inside
         raises ``ConcurrentUseError`` (``mjcbf.safety.guard``)."""
         self._check(data)
-        self._busy.enter()
-        try:
+        with self._busy:
             result = self._filter(data, u_nominal)
-        finally:
-            self._busy.exit()
         if data.nefc:  # constraint forces act: reported in a field of their own
             force = float(np.max(np.abs(data.qfrc_constraint)))
             return result._replace(constraint_force=force)
@@ -488,9 +472,9 @@ class CBFFilter:
             raise InvalidActionError(_bad_nominal(self.nu, np.asarray(u_nominal)))
         if self._gain is not None:  # the paper's case: one row, α linear, solved exactly
             return self._filter_one_row(data, u_hat, self._gain)  # checks finiteness itself
-        if not (np.abs(u_hat) <= MAX_VALUE).all():
+        if not kernels.within(u_hat, MAX_VALUE):
             raise InvalidActionError(_bad_nominal(self.nu, u_hat))
-        if not self._finite_state(data):
+        if not usable_state(data):
             return self._unusable_state(u_hat)
         if self._rows_gain is not None:  # several rows, continuous, α linear: compiled rows
             return self._filter_rows(data, u_hat, self._rows_gain)
@@ -531,19 +515,10 @@ class CBFFilter:
         h, V = headways
         if not (np.isfinite(solution.u).all() and np.isfinite(h).all() and np.isfinite(V).all()):
             return self._unusable_state(u_hat)  # values beyond float range
-        if not (V.min() >= 0.0 and _applicable(solution.u)):  # already inside, or a ctrl
-            solution = solution._replace(feasible=False)  # MuJoCo would zero: no guarantee
         result = _result(u_hat, solution, float(np.min(h)), float(np.min(V)))
         self._nearest = int(np.argmin(V))
         result = result._replace(nearest=self.clearance.names[self._nearest])
         return result if self.shield is None else self._shielded(data, u_hat, result)
-
-    def _finite_state(self, data: mujoco.MjData) -> bool:
-        """qpos and qvel hold numbers MuJoCo accepts (``usable_state``), the mocap poses (moved
-        obstacles) finite numbers only."""
-        return bool(
-            kernels.usable(data.qpos, data.qvel, data.mocap_pos, data.mocap_quat, MAX_VALUE)
-        )
 
     def _unusable_state(self, u_hat: Array) -> FilterResult:
         """A state with NaN or inf in it: nothing can be certified; the best effort is û clipped
@@ -647,8 +622,6 @@ class CBFFilter:
         if not (np.isfinite(L).all() and np.isfinite(b).all()):
             return self._unusable_state(u_hat)  # values beyond float range
         solution = self._solve_rows(QP(u_nominal=u_hat, L=L, b=b, lo=lo, hi=hi), self._qp_solver)
-        if not (V.min() >= 0.0 and _applicable(solution.u)):  # already inside, or a ctrl
-            solution = solution._replace(feasible=False)  # MuJoCo would zero: no guarantee
         result = _result(u_hat, solution, float(h.min()), float(V.min()))
         self._nearest = int(np.argmin(V))
         return result._replace(nearest=self.clearance.names[self._nearest])
@@ -682,12 +655,9 @@ class CBFFilter:
         return solver.solve(qp)
 
 
-_NONE = np.zeros(0)
-
-
 def _applicable(u: Array) -> bool:
     """u is a ctrl MuJoCo applies: within ±``MAX_VALUE`` (it zeroes a larger one)."""
-    return bool(kernels.usable(u, _NONE, _NONE, _NONE, MAX_VALUE))
+    return bool(kernels.within(u, MAX_VALUE))
 
 
 def _bad_nominal(nu: int, u_hat: Array) -> str:
@@ -699,16 +669,19 @@ def _bad_nominal(nu: int, u_hat: Array) -> str:
 
 
 def _result(u_hat: Array, solution: Solution, h: float, V: float) -> FilterResult:
+    """The result of a solved QP, with min h̃ and min V at the state: never feasible from inside
+    an obstacle (V < 0: the guarantee is already lost) or with a ctrl MuJoCo would zero."""
     correction = math.dist(solution.u.tolist(), u_hat.tolist())
     active = correction > 0.0
-    status = ("filtered" if active else "nominal") if solution.feasible else "infeasible"
+    feasible = solution.feasible and V >= 0.0 and _applicable(solution.u)
+    status = ("filtered" if active else "nominal") if feasible else "infeasible"
     return FilterResult(
         u=solution.u,
         active=active,
         h=h,
         V=V,
         correction=correction,
-        feasible=solution.feasible,
+        feasible=feasible,
         status=status,
         slack=solution.slack,
         solver=solution.solver,

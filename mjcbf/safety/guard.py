@@ -20,7 +20,8 @@ import threading
 import mujoco
 import numpy as np
 
-from mjcbf.errors import ConcurrentUseError, InvalidParameterError, InvalidTypeError
+from mjcbf.errors import ConcurrentUseError, InvalidParameterError
+from mjcbf.validate import require
 
 _SIZES = ("nq", "nv", "nu", "na", "nbody", "njnt", "ngeom", "nsite", "nmocap", "neq", "nsensor")
 _OPTIONS = ("timestep", "integrator", "disableflags", "enableflags", "density", "viscosity")
@@ -66,14 +67,6 @@ _ARRAYS = (
 )
 
 
-def require_model(model: object) -> mujoco.MjModel:
-    """``model`` if it is a ``mujoco.MjModel``, else ``InvalidTypeError`` (before any MuJoCo call
-    could meet it)."""
-    if not isinstance(model, mujoco.MjModel):
-        raise InvalidTypeError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
-    return model
-
-
 def same_model(a: mujoco.MjModel, b: mujoco.MjModel) -> bool:
     """Whether two models agree in every size and quantity the filter reads (kinematics,
     inertia, geoms, actuators, options): the same robot, e.g. a pickled copy."""
@@ -90,7 +83,8 @@ def same_model(a: mujoco.MjModel, b: mujoco.MjModel) -> bool:
 
 class ModelCheck:
     """Refuses ``MjData`` of another model (``InvalidParameterError``) and non-``MjData``
-    (``InvalidTypeError``); the filter's model by identity, an equal copy once compared."""
+    (``InvalidTypeError``, by ``validate.require``); the filter's model by identity, an equal
+    copy once compared."""
 
     def __init__(self, model: mujoco.MjModel) -> None:
         self.model = model
@@ -100,10 +94,8 @@ class ModelCheck:
         model = getattr(data, "model", None)
         if model is self.model or model is self._copy:
             return
-        if not isinstance(data, mujoco.MjData) or not isinstance(model, mujoco.MjModel):
-            raise InvalidTypeError(
-                f"data must be the mujoco.MjData of the filter's model, got {type(data).__name__}"
-            )
+        require("data", data, mujoco.MjData, "the mujoco.MjData of the filter's model")
+        model = data.model
         if not same_model(self.model, model):
             raise InvalidParameterError(
                 "data belongs to another model than the filter's (its sizes or parameters "
@@ -123,8 +115,8 @@ class ModelCheck:
 
 
 class OneCallAtATime:
-    """A non-blocking lock: ``enter`` raises ``ConcurrentUseError`` while another thread is
-    inside; pickles and deep-copies as a fresh, free lock."""
+    """A non-blocking lock, used as ``with busy:``: entering raises ``ConcurrentUseError`` while
+    another thread is inside; pickles and deep-copies as a fresh, free lock."""
 
     __slots__ = ("_lock",)
 
@@ -134,7 +126,7 @@ class OneCallAtATime:
     def __reduce__(self) -> tuple[type[OneCallAtATime], tuple[()]]:
         return (OneCallAtATime, ())
 
-    def enter(self) -> None:
+    def __enter__(self) -> None:
         if not self._lock.acquire(blocking=False):
             raise ConcurrentUseError(
                 "this CBFFilter is in use by another thread: a filter keeps scratch data and "
@@ -142,5 +134,5 @@ class OneCallAtATime:
                 "worker, each env) a filter of its own"
             )
 
-    def exit(self) -> None:
+    def __exit__(self, *exc: object) -> None:
         self._lock.release()

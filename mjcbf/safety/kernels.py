@@ -19,6 +19,8 @@ SPHERE, HALFSPACE = 0, 1
 _MIN_DISTANCE = 1e-12  # [m] at a sphere's centre the normal is arbitrary: take +x
 _NORM_EPS = 1e-12  # ‖L‖² below this counts as L = 0 (erratum 5)
 _STEER_EPS = 1e-6  # |L_i| below this: coordinate i does not steer the row
+MAX_VALUE = 1e10  # mjMAXVAL: MuJoCo resets the data beyond it (qpos, qvel, qacc), zeroes a ctrl
+_LARGEST = 1.7976931348623157e308  # the largest float: |x| ≤ it means x is finite
 
 
 @njit(cache=True, nogil=True)
@@ -227,13 +229,12 @@ def filter_one_row(
     """The paper's filter in one call: the row (Eqs. 8-13) with α(h̃) = γ h̃, then the exact
     projection (Eqs. 14-15) into ``u``, inside ``box`` (shape (2, nu): lo, hi) unless its first
     entry is NaN. Returns (code, slack, ‖u − û‖, h̃, V): code 0 feasible, 1 infeasible, 2 û not
-    a ctrl MuJoCo applies (NaN, or beyond ±1e10, mjMAXVAL), 3 a state MuJoCo would reset (qpos
-    or qvel NaN or beyond ±1e10); nothing computed for 2 and 3."""
+    a ctrl MuJoCo applies (NaN, or beyond ±``MAX_VALUE``), 3 a state MuJoCo would reset (qpos or
+    qvel NaN or beyond ±``MAX_VALUE``); nothing computed for 2 and 3."""
     nu = u_hat.shape[0]
-    for i in range(nu):
-        if not abs(u_hat[i]) <= 1e10:
-            return 2, 0.0, 0.0, 0.0, 0.0
-    if not usable(qpos, qvel, qpos[:0], qvel[:0], 1e10):
+    if not within(u_hat, MAX_VALUE):
+        return 2, 0.0, 0.0, 0.0, 0.0
+    if not (within(qpos, MAX_VALUE) and within(qvel, MAX_VALUE)):
         return 3, 0.0, 0.0, 0.0, 0.0
     v, jdq, JMinvc = np.empty(3), np.empty(3), np.empty(3)
     JMinvB = np.empty((3, nu))
@@ -318,18 +319,20 @@ def min_distance(p, kinds, geoms, dims, sizes):
 
 
 @njit(cache=True, nogil=True)
-def usable(qpos, qvel, mocap_pos, mocap_quat, bound):
-    """|qpos|, |qvel| ≤ ``bound`` (NaN is not) and the mocap poses finite."""
-    for x in qpos:
+def within(values, bound):
+    """Every entry of ``values`` (any shape) is a number with |x| ≤ ``bound`` (NaN is not)."""
+    for x in values.flat:
         if not abs(x) <= bound:
-            return False
-    for x in qvel:
-        if not abs(x) <= bound:
-            return False
-    for x in mocap_pos.flat:
-        if not math.isfinite(x):
-            return False
-    for x in mocap_quat.flat:
-        if not math.isfinite(x):
             return False
     return True
+
+
+@njit(cache=True, nogil=True)
+def usable(qpos, qvel, mocap_pos, mocap_quat):
+    """A state MuJoCo steps as it is: |qpos|, |qvel| ≤ ``MAX_VALUE`` and the mocap poses finite."""
+    return (
+        within(qpos, MAX_VALUE)
+        and within(qvel, MAX_VALUE)
+        and within(mocap_pos, _LARGEST)
+        and within(mocap_quat, _LARGEST)
+    )

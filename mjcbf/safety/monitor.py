@@ -24,7 +24,7 @@ from mjcbf.safety.geometry import (
     resolve_robot,
     self_collision_pairs,
 )
-from mjcbf.safety.guard import require_model
+from mjcbf.validate import require
 
 _FAR = 1e6  # [m] distmax of the ground truth: every pair is measured, however far
 
@@ -56,7 +56,8 @@ class SafetyMonitor:
         self_collision: bool = False,
         joint_limits: bool = False,
     ) -> None:
-        self.model = require_model(model)
+        require("model", model, mujoco.MjModel, "a mujoco.MjModel")
+        self.model = model
         self.obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
         self.python = [o for o in self.obstacles if isinstance(o, (Sphere, HalfSpace))]
         self._packed = pack_obstacles(self.python)

@@ -36,25 +36,26 @@ FD_STEP = 1e-6  # finite-difference step in ctrl, relative to the ctrl range (or
 LINEARIZATION_MARGIN = 1e-9
 
 
-_BAD = (
-    int(mujoco.mjtWarning.mjWARN_BADQPOS),
-    int(mujoco.mjtWarning.mjWARN_BADQVEL),
-    int(mujoco.mjtWarning.mjWARN_BADQACC),
-    int(mujoco.mjtWarning.mjWARN_BADCTRL),  # NaN/inf ctrl: MuJoCo zeroes it
+# MuJoCo's warnings of a state it reset (NaN/huge qpos, qvel, qacc) or a ctrl it zeroed
+_BAD_INDEX = np.array(
+    [
+        mujoco.mjtWarning.mjWARN_BADQPOS,
+        mujoco.mjtWarning.mjWARN_BADQVEL,
+        mujoco.mjtWarning.mjWARN_BADQACC,
+        mujoco.mjtWarning.mjWARN_BADCTRL,
+    ],
+    dtype=np.int64,
 )
-_BAD_INDEX = np.array(_BAD, dtype=np.int64)
 
 
-MAX_VALUE = 1e10  # mjMAXVAL: MuJoCo resets the data when |qpos|, |qvel| or |qacc| exceeds it
-
-
-_NO_MOCAP = np.zeros(0)
+MAX_VALUE = kernels.MAX_VALUE  # mjMAXVAL [qpos, qvel and ctrl units]
 
 
 def usable_state(data: mujoco.MjData) -> bool:
-    """qpos and qvel are numbers MuJoCo accepts (within ±``MAX_VALUE``; NaN is not): its next
-    ``mj_step`` from any other state resets the data to qpos0, so nothing can be said of it."""
-    return bool(kernels.usable(data.qpos, data.qvel, _NO_MOCAP, _NO_MOCAP, MAX_VALUE))
+    """qpos and qvel are numbers MuJoCo accepts (within ±``MAX_VALUE``; NaN is not: its next
+    ``mj_step`` from any other state resets the data to qpos0, so nothing can be said of it), and
+    the mocap poses (moved obstacles) are finite."""
+    return bool(kernels.usable(data.qpos, data.qvel, data.mocap_pos, data.mocap_quat))
 
 
 def clear_instabilities(data: mujoco.MjData) -> None:

@@ -178,11 +178,6 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
         base._step_mujoco_simulation = _PhysicsStepWatcher(self.steps, base)
         self.steps.watched = True
 
-    def record_V(self) -> None:
-        """Fold V of the current physics state into this env step's worst V (the watcher's
-        hook, after every physics step)."""
-        self.steps.record()
-
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         """Reset the env and the filter's memory of its previous answer."""
         self.cbf.reset()
