@@ -169,6 +169,8 @@ def run_scenario(config: RunConfig, progress: bool = True) -> Run:
             "V": np.zeros(n),
             "active": np.zeros(n, dtype=bool),
         }
+        clearance = meter.clearance  # h̃ and V of every barrier, without the rows
+        h_all, V_all = np.zeros(clearance.size), np.zeros(clearance.size)
         infeasible = 0
         filter_times = []
         mujoco.mj_forward(model, data)
@@ -187,12 +189,11 @@ def run_scenario(config: RunConfig, progress: bool = True) -> Run:
                 env.step(u_nominal)
                 rec["u"][k] = u_nominal
             mujoco.mj_forward(model, data)
-            rows = meter.rows(data)
+            clearance.headways(data, meter.tau_d, h_all, V_all, True)
             rec["t"][k] = (k + 1) * dt
             rec["q"][k], rec["qd"][k] = data.qpos, data.qvel
             rec["u_nominal"][k] = u_nominal
-            rec["h"][k] = min(row.h for row in rows)
-            rec["V"][k] = min(row.V for row in rows)
+            rec["h"][k], rec["V"][k] = float(np.min(h_all)), float(np.min(V_all))
         wall = time.perf_counter() - start
         correction = np.linalg.norm(rec["u"] - rec["u_nominal"], axis=1)
         median_us = float(np.median(filter_times) * 1e6) if filter_times else None

@@ -5,6 +5,7 @@ benchmark code."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import mujoco
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from mjcbf import SafeActionWrapper
-from mjcbf.bench import certified
+from mjcbf.bench import certified, files
 
 
 def start_model_dt(env_name: str) -> float:
@@ -76,7 +77,6 @@ def test_certified_states_stay_certified_along_the_closed_loop() -> None:
 
 
 def test_certified_suite_writes_rows_with_the_documented_keys(tmp_path: Path) -> None:
-    import json
 
     from mjcbf.cli import main
 
@@ -94,3 +94,17 @@ def test_certified_suite_writes_rows_with_the_documented_keys(tmp_path: Path) ->
         assert shielded["filter_over_env_step"] > 0.0
         assert rows[(case, "none")]["intervention_rate"] is None
     assert "sampled-data + limits" in (out / "results.md").read_text()
+    per_run = files.read_runs(out)  # every run and start, compressed beside the rows
+    assert "runs" not in results and len(per_run["runs"]) == 2 * 4 * len(certified.FILTERS)
+    assert set(per_run["starts"]) == {"arm/20ms", "reacher/20ms"}
+    assert results["machine"]["versions"]["mujoco"] and results["machine"]["load_average_at_end"]
+
+
+def test_results_files_round_trip_and_are_reproducible(tmp_path: Path) -> None:
+    runs = [{"seed": i, "min_V": 0.1 * i, "policy": "random"} for i in range(50)]
+    first = files.write_results(tmp_path / "a", {"schema": "x"}, runs)
+    second = files.write_results(tmp_path / "b", {"schema": "x"}, runs)
+    assert [p.name for p in first] == [files.RESULTS, files.RUNS]
+    assert files.read_runs(tmp_path / "a") == runs
+    assert first[1].read_bytes() == second[1].read_bytes()  # no timestamp in the gzip header
+    assert json.loads(first[0].read_text()) == {"schema": "x"}

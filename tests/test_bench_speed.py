@@ -29,6 +29,8 @@ REQUIRED_CASES = {
     "env_step_wrapped",
     "env_step_wrapped_shield",
     "env_step_wrapped_continuous",
+    "env_step_raw_random",
+    "env_step_wrapped_shield_random",
 }
 
 
@@ -56,11 +58,11 @@ def test_quick_run_writes_json_table_and_plot(quick_run: tuple[Path, dict[str, A
 
 def test_machine_info_is_recorded(quick_run: tuple[Path, dict[str, Any], int]) -> None:
     machine = quick_run[1]["machine"]
-    assert machine["cpu_model"]
-    assert machine["usable_cores"] >= 1
-    for name in ("mujoco", "numpy"):
+    assert machine["cpu"] and machine["cpu_count"] >= machine["cpus_available"] >= 1
+    for name in ("mujoco", "numpy", "gymnasium", "osqp", "qpsolvers"):
         assert machine["versions"][name]
     assert machine["python"] and machine["date_utc"]
+    assert len(machine["load_average_at_start"]) == len(machine["load_average_at_end"]) == 3
 
 
 def test_every_case_has_positive_finite_times(quick_run: tuple[Path, dict[str, Any], int]) -> None:
@@ -87,7 +89,7 @@ def test_every_ratio_is_finite_and_positive(quick_run: tuple[Path, dict[str, Any
         assert r["value"] == pytest.approx(medians[r["numerator"]] / medians[r["denominator"]])
     # every non-floor case has its ratio (to the floor, to our filter, or to the raw step)
     with_ratio = {r["numerator"] for r in results["ratios"]}
-    assert keys - {"floor", "env_step_raw"} <= with_ratio
+    assert keys - {"floor", "env_step_raw", "env_step_raw_random"} <= with_ratio
 
 
 def test_targets_are_evaluated_or_say_why_not(quick_run: tuple[Path, dict[str, Any], int]) -> None:
@@ -162,3 +164,25 @@ def test_without_out_a_fresh_folder_under_the_cwd_never_the_committed_results(
     assert _snapshot(RESULTS) == committed
     again = fresh_folder("speed")  # the next run's folder, though in the same second
     assert again.name != written.name and not again.exists()
+
+
+def test_the_default_filter_keeps_random_actions_out(
+    quick_run: tuple[Path, dict[str, Any], int],
+) -> None:
+    """The random-action cases (an untrained RL policy) step the env for real: the default
+    wrapper's steps, warm-up included, have cost 0 (no physics step inside)."""
+    cases = {c["key"]: c for c in quick_run[1]["cases"]}
+    shielded = cases["env_step_wrapped_shield_random"]["info"]
+    assert shielded["steps_including_warmup"] > 0 and shielded["cost_steps"] == 0
+    assert shielded["nominal"].startswith("uniform in [-1, 1]")
+
+
+def test_the_async_vector_throughput_is_measured(
+    quick_run: tuple[Path, dict[str, Any], int],
+) -> None:
+    vector = quick_run[1]["vector"]
+    rates = vector["env_steps_per_s"]
+    assert _positive(rates["1"]) and _positive(rates["2"])
+    assert vector["ratio_2_over_1"] == pytest.approx(rates["2"] / rates["1"])
+    assert vector["met"] == (vector["ratio_2_over_1"] >= 1.7)
+    assert "2 workers / 1" in (quick_run[0] / "results.md").read_text(encoding="utf-8")

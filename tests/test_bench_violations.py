@@ -283,7 +283,9 @@ def test_quick_run_writes_valid_results_in_which_no_filter_violates(quick: Path)
     table = (quick / "results.md").read_text()
     assert "| no filter | 1 | 3 |" in table and "sampled-data CBF, torque-limited" in table
     assert "- sampled-data CBF, unlimited: " in table  # the breakdown of the violating runs
-    assert json.loads((quick / "machine.json").read_text())["mujoco"] == mujoco.__version__
+    assert (
+        json.loads((quick / "machine.json").read_text())["versions"]["mujoco"] == mujoco.__version__
+    )
 
 
 @pytest.mark.parametrize(

@@ -138,3 +138,36 @@ def test_the_fallback_adversary_drives_the_arm_into_the_box() -> None:
             mujoco.mj_step(model, data)
             v_min = min(v_min, truth.measure(data)[0])
     assert v_min < 0.0
+
+
+def test_an_env_of_ones_own_selects_the_suite_on_gymnasiums_reacher(tmp_path: Path) -> None:
+    """``--env/--robot/--obstacle`` alone run the certified-start suite on that env: here
+    Gymnasium's Reacher-v5 as it ships, its target geom (moved by its own slide joints) the
+    obstacle; every physics step is checked and the filter's row has no violating step."""
+    out = tmp_path / "reacher"
+    argv = ["bench", "violations", "--env", "Reacher-v5", "--robot", "body0"]
+    rc = main(
+        [*argv, "--obstacle", "target", "--quick", "--quiet", "--no-plots", "--out", str(out)]
+    )
+    assert rc == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["schema"] == wholebody.SCHEMA
+    settings = results["settings"]
+    assert settings["env_id"] == "Reacher-v5" and settings["obstacles"] == ["target"]
+    rows = {r["filter"]: r for r in results["rows"]}
+    shielded = rows["sampled+limits"]
+    assert shielded["physics_steps"] > 0 and shielded["violation_steps"] == 0
+    assert shielded["infeasible_steps"] == 0
+
+
+def test_own_env_options_with_another_suite_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "never"
+    argv = ["bench", "violations", "--suite", "certified", "--env", "Reacher-v5", "--quick"]
+    assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert (
+        "--env: options of --suite wholebody (an env of your own), not of --suite certified" in err
+    )
+    assert not out.exists()

@@ -449,3 +449,29 @@ def test_a_nan_obstacle_pose_is_unusable_not_a_crash() -> None:
         result = cbf.filter(data, np.ones(MODEL.nu))
         assert np.all(np.isfinite(result.u)) and not result.feasible
     assert SafetyMonitor(MODEL, [Geom("o_box")], robot=ROBOT).distance(data) == -np.inf
+
+
+def test_the_compiled_spectral_norm_bounds_the_svds_from_above() -> None:
+    """‖J‖₂ of the settle bound: never below ``np.linalg.norm(J, 2)``, at most 1e-12 relative
+    above it, on random, rank-deficient, nearly degenerate and badly scaled Jacobians; 0 for 0;
+    inf (no bound) for a non-finite J."""
+    from mjcbf.safety.kernels import spectral_norm
+
+    rng = np.random.default_rng(11)
+    cases = []
+    for n in (1, 2, 3, 7):
+        for _ in range(300):
+            J = rng.normal(size=(3, n)) * 10.0 ** rng.uniform(-3, 3)
+            if rng.random() < 0.3:
+                J[2] = 0.0  # planar arm
+            cases.append(J)
+    U, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    W, _ = np.linalg.qr(rng.normal(size=(2, 2)))
+    cases.append(U[:, :2] @ np.diag([1.0, 1.0 - 5.6e-9]) @ W.T)  # nearly equal top values
+    cases += [s * np.array([[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]]) for s in (1e-200, 1e-80, 1e160)]
+    for J in cases:
+        exact = np.linalg.norm(J, 2)
+        assert exact <= spectral_norm(J) <= exact * (1.0 + 2e-12)
+    assert spectral_norm(np.zeros((3, 4))) == 0.0
+    assert spectral_norm(np.array([[np.nan, 0.0], [0.0, 0.0], [0.0, 0.0]])) == np.inf
+    assert spectral_norm(np.array([[np.inf, 0.0], [0.0, 0.0], [0.0, 0.0]])) == np.inf

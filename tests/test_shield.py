@@ -19,6 +19,7 @@ from mjcbf.envs.two_link_arm import TwoLinkArmEnv
 from mjcbf.envs.model import ArmParameters, build_model
 from mjcbf.errors import InvalidParameterError
 from mjcbf.safety.shield import MARGIN
+from mjcbf.safety.conditions import SampledCondition
 from mjcbf.safety.filter import CBFFilter
 from mjcbf.safety.dynamics import PointDynamics
 from mjcbf.safety.monitor import SafetyMonitor
@@ -234,3 +235,77 @@ def test_a_changed_timestep_is_refused_with_the_fix() -> None:
         "and the braking shield's rates depend on it; build a new filter after changing the "
         "timestep"
     )
+
+
+def _shielded_arm(gravity: float) -> tuple[CBFFilter, mujoco.MjModel]:
+    model = build_model(ArmParameters(gear=40.0, gravity=gravity))
+    cbf = CBFFilter(
+        model, [OBSTACLE], time_headway=0.2, alpha=10.0, discretization="sampled", period_steps=5
+    )
+    return cbf, model
+
+
+def test_reusing_the_nominal_checks_period_changes_no_answer() -> None:
+    """The shield's period check of an answer that is û reuses the sampled filter's own check of
+    û (the same start state and ctrl): along closed loops, a filter that reuses it and one that
+    simulates every period itself give the same ctrl, feasibility and plan, call by call."""
+    reused_calls = 0
+    for gravity in (0.0, 9.81):
+        cbf, model = _shielded_arm(gravity)
+        plain, _ = _shielded_arm(gravity)
+        assert cbf.shield is not None and plain.shield is not None
+        plain.shield.prediction = None  # every period simulated by the shield itself
+        rng = np.random.default_rng(7)
+        for _episode in range(3):
+            data = mujoco.MjData(model)
+            data.qpos[:] = rng.uniform(-np.pi, np.pi, 2)
+            data.qvel[:] = rng.uniform(-1.0, 1.0, 2)
+            cbf.reset()
+            plain.reset()
+            for step in range(150):
+                mujoco.mj_forward(model, data)
+                u_hat = rng.uniform(-1.0, 1.0, 2) if step % 20 else np.array([0.0, -1.0])
+                a, b = cbf.filter(data, u_hat), plain.filter(data, u_hat)
+                np.testing.assert_array_equal(a.u, b.u)
+                assert (a.feasible, a.status) == (b.feasible, b.status)
+                np.testing.assert_array_equal(
+                    cbf.shield._certified_next, plain.shield._certified_next
+                )
+                reused_calls += a.status == "nominal"
+                data.ctrl[:] = a.u
+                for _ in range(cbf.shield.n_steps):
+                    mujoco.mj_step(model, data)
+    assert reused_calls > 50  # the reuse was exercised
+
+
+def test_a_nan_distance_fails_the_period_check() -> None:
+    """A distance that comes out NaN is no evidence of safety: the period check fails."""
+    cbf, model = _shielded_arm(0.0)
+    shield = cbf.shield
+    assert shield is not None
+    data = mujoco.MjData(model)
+    data.qpos[:] = (-1.0, 0.3)
+    mujoco.mj_forward(model, data)
+    mujoco.mj_getState(model, data, shield._start, shield._spec)
+    shield.prediction = None
+    assert shield._period(np.zeros(2))  # far from the obstacle: the period passes
+    shield._min_V = lambda: math.nan  # type: ignore[assignment]
+    assert not shield._period(np.zeros(2))
+    assert not shield._rollout_from(shield._start).certified
+
+
+def test_the_rollouts_distance_probe_follows_a_copied_filter() -> None:
+    """The probe reads the robot point through a view of the shield's scratch MjData: a pickled
+    or deep-copied filter's probe views its own scratch, not the original's."""
+    import copy
+    import pickle
+
+    cbf, _ = _shielded_arm(0.0)
+    assert cbf.shield is not None
+    for twin in (pickle.loads(pickle.dumps(cbf)), copy.deepcopy(cbf)):
+        shield, condition = twin.shield, twin.condition
+        assert shield is not None and isinstance(condition, SampledCondition)
+        probe, scratch = shield._min_V, shield._scratch
+        assert probe.data is scratch and np.shares_memory(probe._point, scratch.site_xpos)
+        assert not np.shares_memory(probe._point, cbf.shield._scratch.site_xpos)
+        assert shield.prediction is condition.prediction

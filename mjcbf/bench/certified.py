@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mjcbf.bench.episodes import OBSTACLE_DISTANCE, OBSTACLE_RADIUS
+from mjcbf.bench.machine import finish, machine_info
 from mjcbf.bench.report import FilterTally, fmt, table
 from mjcbf.safety.barriers import Sphere
 from mjcbf.safety.monitor import SafetyMonitor
@@ -45,7 +46,9 @@ from mjcbf.safety.wrapper import SafeActionWrapper
 
 Array = NDArray[np.float64]
 
-SCHEMA = "mjcbf.bench.certified/1"
+# /2: runs and starts in runs.json.gz (the committed results of /1 were split into the /2 files
+# as they were; their "machine" keeps /1's keys, from before bench.machine's one record)
+SCHEMA = "mjcbf.bench.certified/2"
 ENVS = ("arm", "reacher")
 FILTERS = ("none", "continuous", "sampled", "sampled+limits")
 POLICIES = ("random", "adversarial")
@@ -447,15 +450,15 @@ def plot_min_V(
 
 
 def run(args: argparse.Namespace) -> int:
-    """``mjcbf bench violations --suite certified``: results.json, results.md, a plot."""
-    import json
-
-    from mjcbf.bench import report
+    """``mjcbf bench violations --suite certified``: results.json (the rows), runs.json.gz (every
+    run and start), results.md, a plot."""
+    from mjcbf.bench import files, report
     from mjcbf.bench.violations import size_of, suite_folder
 
     n_episodes, duration = size_of(args, DEFAULT_SIZE, QUICK_SIZE, DEFAULT_SIZE)
     out = suite_folder(args)
     case_list = cases(args.periods, args.envs)
+    machine = machine_info()
     tic = time.perf_counter()
     rows, records, starts = sweep(
         case_list,
@@ -483,10 +486,12 @@ def run(args: argparse.Namespace) -> int:
             "time_headway_s": TIME_HEADWAY,
             "alpha_per_s": ALPHA,
         },
-        "machine": report.machine_info(),
+        "machine": finish(machine),
         "code": report.code_info(),
         "wall_time_s": wall,
         "rows": rows,
+    }
+    per_run = {
         "runs": records,
         "starts": {
             key: [
@@ -504,8 +509,7 @@ def run(args: argparse.Namespace) -> int:
             for key, group in starts.items()
         },
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    files.write_results(out, results, per_run)
     table = markdown_table(rows)
     (out / "results.md").write_text(
         "# Violations from certified starts (`mjcbf bench violations --suite certified`)\n\n"

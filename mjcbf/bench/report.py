@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
-import platform
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
@@ -13,7 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.bench.machine import cpu_model, usable_cores
+from mjcbf.bench import files, machine
 from mjcbf.errors import MjcbfError
 
 RESULTS = "results.json"
@@ -131,25 +128,6 @@ def validate(results: dict[str, Any]) -> None:
         )
     for record in runs:
         _check(set(RUN_KEYS) <= set(record), f"run {record.get('config')}: missing keys")
-
-
-def machine_info() -> dict[str, Any]:
-    """The machine and software the sweep runs on."""
-    import gymnasium
-    import mujoco
-
-    return {
-        "cpu": cpu_model(),
-        "cpus_available": usable_cores(),
-        "load_average_at_start": [round(x, 2) for x in os.getloadavg()]
-        if hasattr(os, "getloadavg")
-        else None,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "mujoco": mujoco.__version__,
-        "numpy": np.__version__,
-        "gymnasium": gymnasium.__version__,
-    }
 
 
 def code_info() -> dict[str, Any]:
@@ -348,9 +326,7 @@ def _describe(results: dict[str, Any]) -> list[str]:
         f"- Time: {results['wall_time_s']:.0f} s wall, {results['cpu_s']:.0f} CPU-s in the runs "
         f"({results['cpu_s'] / max(s['workers'], 1):.0f} s if the {s['workers']} workers had "
         "their cores to themselves).",
-        f"- Machine: {m['cpu']}, {m['cpus_available']} CPUs available, load average at start "
-        f"{m['load_average_at_start']}; {m['platform']}; Python {m['python']}, MuJoCo "
-        f"{m['mujoco']}, NumPy {m['numpy']}, Gymnasium {m['gymnasium']}.",
+        f"- Machine: {machine.describe(m)}.",
         f"- Code: mjcbf {c['mjcbf']}, commit {c['git_commit'] or 'unknown'}"
         + (
             " with local changes under mjcbf/ (uncommitted or untracked files)."
@@ -451,9 +427,9 @@ def write(results: dict[str, Any], out: Path, plots: bool = True) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / RESULTS, out / TABLE, out / MACHINE]
-    paths[0].write_text(json.dumps(results, indent=1) + "\n")
+    files.write_results(out, results)
     paths[1].write_text(results_markdown(results, plots))
-    paths[2].write_text(json.dumps(results["machine"], indent=2) + "\n")
+    files.write_json(paths[2], results["machine"])
     if plots:
         plot_vs_period(results["configurations"], out / PLOT_PERIOD)
         plot_min_V_histogram(results["configurations"], results["runs"], out / PLOT_HISTOGRAM)

@@ -38,7 +38,6 @@ violations against timesteps, one line per run).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -49,6 +48,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from mjcbf.bench import files
+from mjcbf.bench.machine import finish, machine_info
 from mjcbf.bench.options import add_output_options, output_folder
 from mjcbf.errors import InvalidParameterError, MjcbfError
 
@@ -487,17 +488,12 @@ def run(args: argparse.Namespace) -> int:
             "mjcbf bench rl needs Stable-Baselines3 and torch: pip install 'mjcbf[rl]'"
         )
     import gymnasium as gym
-    import stable_baselines3
-    import torch
 
     import mjcbf
     from mjcbf.bench import report
 
     probe = gym.make(mjcbf.REACH_ENV_ID).unwrapped
-    machine = report.machine_info() | {
-        "torch": torch.__version__,
-        "stable_baselines3": stable_baselines3.__version__,
-    }
+    machine = machine_info(("torch", "stable-baselines3"))
     code = report.code_info()  # before training: the code that runs, not what HEAD is after
     start = time.perf_counter()
     runs = run_all(specs, args.workers, progress=not args.quiet)
@@ -519,15 +515,14 @@ def run(args: argparse.Namespace) -> int:
             "episode_steps": mjcbf.REACH_EPISODE_STEPS,
             "gear_Nm": float(probe.model.actuator_gear[0, 0]),  # type: ignore[attr-defined]
         },
-        "machine": machine,
+        "machine": finish(machine),
         "code": code,
         "wall_time_s": time.perf_counter() - start,
         "runs": runs,
         "summary": summarize(runs),
     }
     out.mkdir(parents=True, exist_ok=True)
-    written = [out / "results.json", out / "results.md"]
-    written[0].write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    written = [*files.write_results(out, results), out / "results.md"]
     written[1].write_text(markdown(results), encoding="utf-8")
     if not args.no_plots:
         plot(runs, out / "training.png")

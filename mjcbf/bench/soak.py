@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import csv
 import gc
-import json
 import math
 import shlex
 import sys
@@ -56,13 +55,15 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from mjcbf.bench.files import write_json
+from mjcbf.bench.machine import describe, finish, machine_info
 from mjcbf.bench.options import (
     add_output_options,
     nonnegative_int,
     output_folder,
     positive_int,
 )
-from mjcbf.bench.report import code_info, fmt, machine_info, percentile_us, table
+from mjcbf.bench.report import code_info, fmt, percentile_us, table
 from mjcbf.errors import InvalidParameterError, MjcbfError
 from mjcbf.policies import Policy, adversarial_policy, random_policy
 from mjcbf.safety.geometry import Geom, Subtree, resolve_robot
@@ -620,9 +621,8 @@ def results_markdown(summary: Mapping[str, Any]) -> str:
         + f") in {wall:.0f} s wall ({wall / 60:.1f} min, {total['steps_per_s_wall']:.0f} wrapped "
         f"steps/s including resets, certification and rendering), seed {s['seed']}; "
         f"{total['render_rounds']} renderers made and closed ({total['frames_rendered']} frames, "
-        f"{total['render_s']:.0f} s). Machine: {m['cpu']}, {m['cpus_available']} CPUs, load "
-        f"average at start {m['load_average_at_start']}; MuJoCo {m['mujoco']}, Python "
-        f"{m['python']}; mjcbf {code['mjcbf']} at {code['git_commit'] or 'unknown commit'}"
+        f"{total['render_s']:.0f} s). Machine: {describe(m)}; mjcbf {code['mjcbf']} at "
+        f"{code['git_commit'] or 'unknown commit'}"
         + (" with local changes" if code["git_dirty"] else "")
         + ".\n\n"
         f"**Verdict: {'passed' if passed['all'] else 'FAILED'}**: violations "
@@ -736,14 +736,14 @@ def run(args: argparse.Namespace) -> int:
             "command": shlex.join(command),
             "process_argv": list(sys.argv),
         },
-        "machine": machine,
+        "machine": finish(machine),
         "code": code,
         **result,
         "files": dict(FILES),
     }
     summary["passed"] = verdict(summary)
     out.mkdir(parents=True, exist_ok=True)
-    (out / FILES["summary"]).write_text(json.dumps(summary, indent=1) + "\n")
+    write_json(out / FILES["summary"], summary)
     write_rss_csv(samples, out / FILES["rss"])
     plot_rss(samples, summary["rss"], out / FILES["plot"])
     (out / FILES["table"]).write_text(results_markdown(summary))

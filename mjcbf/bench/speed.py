@@ -25,20 +25,16 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
-import datetime as _dt
 import gc
 import io
-import json
 import math
 import os
-import platform
 import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +42,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.bench.machine import cpu_model, usable_cores
+from mjcbf.bench import files, machine
 from mjcbf.bench.options import add_output_options, output_folder, positive_float, positive_int
 
 Array = NDArray[np.float64]
@@ -261,13 +257,6 @@ def check_states(model: mujoco.MjModel, n: int) -> list[tuple[Array, Array, Arra
 
 class PeerUnavailable(Exception):
     """A peer cannot be set up here; the message is recorded in results.json."""
-
-
-def _version(dist: str) -> str | None:
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
 
 
 class QpsolversPeer:
@@ -758,7 +747,7 @@ class EnvStepCase:
     filter is inactive on the approach and active while it holds the tip on the boundary.
     """
 
-    def __init__(self, wrapper: str | None, shield: str = "off") -> None:
+    def __init__(self, wrapper: str | None, shield: str = "off", policy: str = "pd") -> None:
         import gymnasium as gym
 
         import mjcbf
@@ -778,6 +767,11 @@ class EnvStepCase:
         base: Any = env.unwrapped
         self._data = base.data
         self._pd = PDController(base.model, reference=(-math.pi / 2, 0.0), kp=4.0, kd=2.0)
+        self.policy = policy
+        # "random": an untrained RL policy, a fresh uniform action per step (the same sequence
+        # for every case: seed 0), from the env's own random starts
+        self._random = np.random.default_rng(0).uniform(-1.0, 1.0, (RANDOM_ACTIONS, base.model.nu))
+        self._k = 0
         self._action = np.zeros(base.model.nu)
         self.steps = 0
         self.active = 0
@@ -785,8 +779,18 @@ class EnvStepCase:
         self.reset()
 
     def reset(self) -> None:
-        self.env.reset(seed=0, options={"scenario": "paper"})
-        self._action = np.clip(self._pd(self._data), -1.0, 1.0)
+        if self.policy == "random":
+            self.env.reset(seed=self._k)
+        else:
+            self.env.reset(seed=0, options={"scenario": "paper"})
+        self._next_action()
+
+    def _next_action(self) -> None:
+        if self.policy == "random":
+            self._action = self._random[self._k % RANDOM_ACTIONS]
+            self._k += 1
+        else:
+            self._action = np.clip(self._pd(self._data), -1.0, 1.0)
 
     def step(self) -> None:
         _, _, terminated, truncated, info = self.env.step(self._action)
@@ -797,7 +801,7 @@ class EnvStepCase:
         if terminated or truncated:
             self.reset()
             return
-        self._action = np.clip(self._pd(self._data), -1.0, 1.0)
+        self._next_action()
 
 
 def env_cases() -> tuple[list[Case], list[EnvStepCase]]:
@@ -828,7 +832,77 @@ def env_cases() -> tuple[list[Case], list[EnvStepCase]]:
         }
         cases.append(Case(key, label, "env", env.step, info=info, before_round=env.reset))
         envs.append(env)
+    for key, label, wrapper, shield in (
+        ("env_step_raw_random", "env.step, TwoLinkArm-v0 raw, random actions", None, "off"),
+        (
+            "env_step_wrapped_shield_random",
+            "env.step, SafeActionWrapper (default), random actions",
+            "sampled",
+            "on",
+        ),
+    ):
+        env = EnvStepCase(wrapper, shield, policy="random")
+        info = {
+            "wrapper": wrapper,
+            "shield": shield,
+            "nominal": "uniform in [-1, 1] per step (seed 0), from the env's random resets",
+        }
+        cases.append(Case(key, label, "env", env.step, info=info, before_round=env.reset))
+        envs.append(env)
     return cases, envs
+
+
+# --- processes: gymnasium.make_vec(..., "async") ----------------------------------------------
+
+VECTOR_WORKERS = (1, 2)  # sub-envs (worker processes) of the async vector env
+VECTOR_SECONDS = 8.0  # [s] of wall time per worker count
+VECTOR_TARGET = 1.7  # issue 13: throughput of 2 workers / 1 worker, nothing else running
+
+
+def _vector_safe_arm(env: Any) -> Any:
+    """The wrapper each async worker builds around its sub-env (default filter: sampled +
+    braking shield, against the env's own obstacle)."""
+    import mjcbf
+
+    return mjcbf.SafeActionWrapper(env, obstacles=_spheres((PAPER_SPHERE,)))
+
+
+def vector_throughput(seconds: float) -> dict[str, Any]:
+    """Env steps per second of ``gymnasium.make_vec(ENV_ID, n, vectorization_mode="async",
+    wrappers=[SafeActionWrapper])`` with the default filter in every sub-env, for n = 1 and 2
+    workers: random actions (seed 0) from the env's random resets (autoreset), ``seconds`` of
+    wall time per n after 50 untimed vector steps. The ratio is the issue's "2 workers / 1"."""
+    import gymnasium as gym
+
+    import mjcbf
+
+    rates: dict[str, float] = {}
+    for n in VECTOR_WORKERS:
+        envs = gym.make_vec(
+            mjcbf.ENV_ID, n, vectorization_mode="async", wrappers=[_vector_safe_arm]
+        )
+        try:
+            envs.reset(seed=0)
+            actions = np.random.default_rng(0).uniform(-1.0, 1.0, (RANDOM_ACTIONS, n, 2))
+            for k in range(50):
+                envs.step(actions[k])
+            steps, tic = 0, time.perf_counter()
+            while time.perf_counter() - tic < seconds:
+                envs.step(actions[(50 + steps) % RANDOM_ACTIONS])
+                steps += 1
+            rates[str(n)] = steps * n / (time.perf_counter() - tic)
+        finally:
+            envs.close()
+    ratio = rates["2"] / rates["1"]
+    return {
+        "label": 'gymnasium.make_vec(TwoLinkArm-v0, n, vectorization_mode="async", '
+        "wrappers=[SafeActionWrapper]), default filter, random actions",
+        "seconds_per_n": seconds,
+        "env_steps_per_s": rates,
+        "ratio_2_over_1": ratio,
+        "target": VECTOR_TARGET,
+        "met": ratio >= VECTOR_TARGET,
+    }
 
 
 # --- ratios and targets -----------------------------------------------------------------------
@@ -851,6 +925,8 @@ class Target:
     official: bool = True  # one of the issue's targets; else the same threshold, for information
     alternatives: tuple[str, ...] = ()
 
+
+RANDOM_ACTIONS = 100_000  # the random-action cases cycle through this many
 
 TARGETS = (
     Target(
@@ -880,29 +956,36 @@ TARGETS = (
     ),
     Target(
         "wrapped_vs_raw_step",
-        "wrapped step (sampled, no shield) <= 1.5x the raw step",
+        "wrapped step (sampled, no shield) <= 2x the raw step (issue 13)",
         "env_step_wrapped",
         "env_step_raw",
         "<=",
-        1.5,
+        2.0,
     ),
     Target(
         "wrapped_shield_vs_raw_step",
-        "wrapped step (sampled + braking shield, the default) <= 3x the raw step (issue 6)",
+        "wrapped step (sampled + braking shield, the default) <= 3x the raw step (issue 13)",
         "env_step_wrapped_shield",
         "env_step_raw",
+        "<=",
+        3.0,
+    ),
+    Target(
+        "wrapped_shield_vs_raw_step_random",
+        "the same with random actions from random starts (an untrained RL policy) <= 3x",
+        "env_step_wrapped_shield_random",
+        "env_step_raw_random",
         "<=",
         3.0,
         official=False,
     ),
     Target(
         "wrapped_continuous_vs_raw_step",
-        "wrapped step (continuous) <= 1.5x the raw step",
+        "wrapped step (continuous) <= 1.3x the raw step (issue 13)",
         "env_step_wrapped_continuous",
         "env_step_raw",
         "<=",
-        1.5,
-        official=False,
+        1.3,
     ),
     Target(
         "vs_cbfpy_fastest",
@@ -974,8 +1057,10 @@ def compute_ratios(medians: dict[str, float], cases: Sequence[Case]) -> list[dic
             add("vs_floor", case.key, "floor")
         elif case.group == "peer":
             add("peer_over_ours", case.key, f"filter_{case.problem}")
-        elif case.group == "env" and case.key != "env_step_raw":
-            add("vs_raw_step", case.key, "env_step_raw")
+        elif case.group == "env" and case.key not in ("env_step_raw", "env_step_raw_random"):
+            # each policy's wrapped step over the raw step under the same policy
+            raw = "env_step_raw_random" if case.key.endswith("_random") else "env_step_raw"
+            add("vs_raw_step", case.key, raw)
     return out
 
 
@@ -1017,40 +1102,21 @@ def evaluate_targets(
 # --- machine and output -----------------------------------------------------------------------
 
 
-def machine_info() -> dict[str, Any]:
-    """CPU model, cores, OS, Python and package versions, date (UTC) and load at the start."""
-    cpu, usable = cpu_model(), usable_cores()
-    packages = (
-        "mujoco",
-        "numpy",
-        "scipy",
-        "gymnasium",
-        "osqp",
-        "qpsolvers",
-        "daqp",
-        "quadprog",
-        "cvxpy",
-        "clarabel",
-        "cbfpy",
-        "jax",
-        "jaxlib",
-        "elastiqp",
-        "qpax",
-    )
-    try:
-        load = list(os.getloadavg())
-    except OSError:
-        load = []
-    return {
-        "cpu_model": cpu,
-        "cpu_count": os.cpu_count(),
-        "usable_cores": usable,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "versions": {name: _version(name) for name in packages},
-        "date_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "loadavg_at_start": load,
-    }
+# the peers and solvers whose versions the speed results record (next to machine.PACKAGES)
+PEER_PACKAGES = (
+    "scipy",
+    "osqp",
+    "qpsolvers",
+    "daqp",
+    "quadprog",
+    "cvxpy",
+    "clarabel",
+    "cbfpy",
+    "jax",
+    "jaxlib",
+    "elastiqp",
+    "qpax",
+)
 
 
 def _fmt(x: float | None) -> str:
@@ -1085,17 +1151,10 @@ def render_markdown(results: dict[str, Any]) -> str:
     """results.md: the machine, the table of medians and ratios, the targets, agreement, skips."""
     m = results["machine"]
     s = results["settings"]
-    v = m["versions"]
-    load = ", ".join(f"{x:.2f}" for x in m["loadavg_at_start"]) or "unknown"
-    load_end = ", ".join(f"{x:.2f}" for x in m.get("loadavg_at_end", [])) or "unknown"
     lines = [
         "# Speed benchmark (`mjcbf bench speed`)",
         "",
-        f"Run {m['date_utc']} on {m['cpu_model']}, {m['usable_cores']} usable cores "
-        f"(cpu_count {m['cpu_count']}; load average {load} at the start, {load_end} at the end); "
-        f"Python {m['python']}, mujoco {v['mujoco']}, numpy {v['numpy']}, osqp {v['osqp']}, "
-        f"qpsolvers {v['qpsolvers']}, cvxpy {v['cvxpy']}, cbfpy {v['cbfpy']}, jax {v['jax']}, "
-        f"elastiqp {v['elastiqp']}; {m['platform']}.",
+        f"Run on {machine.describe(m)}.",
         "",
         f"Per case: up to {s['calls']} timed calls (at least {s['min_calls']}) within "
         f"{s['seconds_per_case']} s, in {s['rounds']} interleaved rounds after {s['warmup']} "
@@ -1135,6 +1194,14 @@ def render_markdown(results: dict[str, Any]) -> str:
         value = "–" if t["value"] is None else f"{t['value']:.3g}"
         extra = f" ({t['reason']})" if t.get("reason") else ""
         lines.append(f"| {label} | {value} | {met}{extra} |")
+    vector = results.get("vector")
+    if vector is not None:
+        rates = vector["env_steps_per_s"]
+        lines.append(
+            f"| `{vector['label']}`: env steps/s of 2 workers / 1 ({rates['2']:.0f} / "
+            f"{rates['1']:.0f}), >= {vector['target']:g} | {vector['ratio_2_over_1']:.3g} | "
+            f"{'**met**' if vector['met'] else '**not met**'} |"
+        )
     lines += [
         "",
         "## Agreement with our answer",
@@ -1177,7 +1244,7 @@ def plot(results: dict[str, Any], path: Path) -> None:
     if floor:
         ax.axvline(floor, color="k", lw=0.8, ls="--", label="MuJoCo floor")
     m = results["machine"]
-    ax.set_title(f"mjcbf bench speed: {m['cpu_model']}, {m['date_utc']}", fontsize=9)
+    ax.set_title(f"mjcbf bench speed: {m['cpu']}, {m['date_utc']}", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     ax.grid(axis="x", which="both", alpha=0.3)
     fig.tight_layout()
@@ -1256,7 +1323,7 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
     from mjcbf.envs import build_model
 
     t_start = time.perf_counter()
-    machine = machine_info()
+    machine_record = machine.machine_info(PEER_PACKAGES)
     model = build_model()
     problems = make_problems(model)
     if progress:
@@ -1276,10 +1343,6 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
     measure(cases, settings, progress)
     overhead = summarize(_time_calls(_noop, 20000, time.perf_counter_ns() + int(5e8), 1000))
 
-    try:
-        machine["loadavg_at_end"] = list(os.getloadavg())
-    except OSError:
-        machine["loadavg_at_end"] = []
     records: list[dict[str, Any]] = []
     for case in cases:
         records.append(
@@ -1300,6 +1363,9 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
         if env.wrapped:
             record["info"]["filter_active_fraction"] = env.active / max(1, env.steps)
 
+    if progress:
+        print("timing make_vec(async) with 1 and 2 workers ...", file=sys.stderr, flush=True)
+    vector = vector_throughput(0.5 if settings.quick else VECTOR_SECONDS)
     answers = {}
     for key, problem in problems.items():
         data = state_data(problem.cbf.model, Q0, QD0)
@@ -1338,7 +1404,7 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
     ]
     return {
         "schema": SCHEMA,
-        "machine": machine,
+        "machine": machine.finish(machine_record),
         "settings": {
             "calls": settings.calls,
             "min_calls": settings.min_calls,
@@ -1364,6 +1430,7 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
         "cases": records,
         "ratios": compute_ratios(medians, cases),
         "targets": evaluate_targets(medians, skipped, settings.quick),
+        "vector": vector,
         "agreement": agreement,
         "skipped": skipped,
         "notes": notes,
@@ -1378,9 +1445,9 @@ def run(args: argparse.Namespace) -> int:
     results = run_benchmark(settings, peers=not getattr(args, "no_peers", False))
     out.mkdir(parents=True, exist_ok=True)
     results["settings"]["wall_s"] = round(results["settings"]["wall_s"], 1)
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
-    (out / "results.md").write_text(render_markdown(results), encoding="utf-8")
-    written = [out / "results.json", out / "results.md"]
+    written = files.write_results(out, results)
+    written.append(out / "results.md")
+    written[-1].write_text(render_markdown(results), encoding="utf-8")
     if not getattr(args, "no_plot", False):
         plot(results, out / "medians.png")
         written.append(out / "medians.png")

@@ -37,12 +37,16 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from mjcbf.bench.episodes import NOMINAL_TORQUE, TIME_HEADWAY, Episode, make_policy, sample_episodes
+from mjcbf.bench.machine import finish, machine_info
 from mjcbf.bench.options import add_output_options, nonnegative_int, output_folder
 from mjcbf.errors import InvalidParameterError, MjcbfError
 
 Array = NDArray[np.float64]
 
 SCHEMA = "mjcbf.bench.violations/1"
+# --suite wholebody's defaults (None on the command line: given or not is how the suite is chosen)
+WHOLEBODY_DEFAULTS = {"env": "mjcbf/Arm7-v0", "robot": "link1", "time_headway": 0.2, "alpha": 10.0}
+_WHOLEBODY_FLAGS = ("obstacle", "self_collision", "joint_limits")
 PERIODS_MS = (1, 5, 10, 20)  # control periods [ms] (the physics step is 1 ms)
 FILTERS = ("none", "continuous", "sampled")
 UNLIMITED_TORQUE = 20.0 * NOMINAL_TORQUE  # [N m] actuator range "without torque limits"
@@ -498,19 +502,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--suite",
         choices=("random-starts", "certified", "wholebody"),
-        default="random-starts",
-        help="random-starts (default): the filters from random safe starts, 1 ms physics, "
+        default=None,
+        help="random-starts (the default, unless an option of the wholebody group below is "
+        "given: then wholebody): the filters from random safe starts, 1 ms physics, "
         "torque-limited and not; certified: starts in the braking shield's certified set, the "
         "arm at ±40 N m and Reacher-v5 (mjcbf.bench.certified; --filters is ignored there); "
         "wholebody: certified starts of any MuJoCo env with a robot subtree and obstacle geoms, "
         "by default mjcbf/Arm7-v0 (mjcbf.bench.wholebody)",
     )
-    wholebody = parser.add_argument_group("--suite wholebody")
+    wholebody = parser.add_argument_group("--suite wholebody (any registered MuJoCo env)")
     wholebody.add_argument(
-        "--env", default="mjcbf/Arm7-v0", help="registered env id (default mjcbf/Arm7-v0)"
+        "--env", default=None, help=f"registered env id (default {WHOLEBODY_DEFAULTS['env']})"
     )
     wholebody.add_argument(
-        "--robot", default="link1", help="root body of the robot's subtree (default link1)"
+        "--robot",
+        default=None,
+        help=f"root body of the robot's subtree (default {WHOLEBODY_DEFAULTS['robot']})",
     )
     wholebody.add_argument(
         "--obstacle",
@@ -526,9 +533,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--joint-limits", action="store_true", help="filter and count the joint limits"
     )
     wholebody.add_argument(
-        "--time-headway", type=float, default=0.2, help="τ_d [s] of the filter (default 0.2)"
+        "--time-headway",
+        type=float,
+        default=None,
+        help=f"τ_d [s] of the filter (default {WHOLEBODY_DEFAULTS['time_headway']:g})",
     )
-    wholebody.add_argument("--alpha", type=float, default=10.0, help="α [1/s] (default 10)")
+    wholebody.add_argument(
+        "--alpha",
+        type=float,
+        default=None,
+        help=f"α [1/s] (default {WHOLEBODY_DEFAULTS['alpha']:g})",
+    )
     parser.add_argument(
         "--envs",
         nargs="+",
@@ -617,6 +632,24 @@ def size_of(
     return episodes, float(duration)
 
 
+def resolve_suite(args: argparse.Namespace) -> None:
+    """Fill in ``--suite`` (wholebody when --env, --robot or --obstacle is given, else
+    random-starts) and the wholebody defaults of ``--env`` and ``--robot``, in place."""
+    given = [k for k in WHOLEBODY_DEFAULTS if getattr(args, k) is not None]
+    given += [k for k in _WHOLEBODY_FLAGS if getattr(args, k)]
+    if args.suite is None:
+        args.suite = "wholebody" if given else "random-starts"
+    elif given and args.suite != "wholebody":
+        options = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise InvalidParameterError(
+            f"{options}: options of --suite wholebody (an env of your own), not of --suite "
+            f"{args.suite}"
+        )
+    for key, value in WHOLEBODY_DEFAULTS.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+
+
 def suite_folder(args: argparse.Namespace) -> Path:
     """``--out`` checked, or a fresh ``out/bench/violations-<suite>-<time>``
     (:func:`mjcbf.bench.options.output_folder`)."""
@@ -627,6 +660,7 @@ def run(args: argparse.Namespace) -> int:
     """``mjcbf bench violations``: run the sweep, write results.json, results.md and plots."""
     from mjcbf.bench import report
 
+    resolve_suite(args)
     if args.suite == "certified":
         from mjcbf.bench import certified
 
@@ -639,7 +673,7 @@ def run(args: argparse.Namespace) -> int:
     out = suite_folder(args)
     episodes = sample_episodes(args.seed, n_episodes, duration)
     configs = configurations(args.periods, args.filters)
-    machine = report.machine_info()
+    machine = machine_info()
     start = time.perf_counter()
     rows, records = sweep(
         episodes, configs, args.backend, args.workers, args.address, progress=not args.quiet
@@ -666,7 +700,7 @@ def run(args: argparse.Namespace) -> int:
             "nominal_torque_Nm": NOMINAL_TORQUE,
             "unlimited_torque_Nm": UNLIMITED_TORQUE,
         },
-        "machine": machine,
+        "machine": finish(machine),
         "code": report.code_info(),
         "wall_time_s": wall,
         "cpu_s": sum(r["cpu_s"] for r in records),

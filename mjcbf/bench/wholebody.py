@@ -41,8 +41,6 @@ steps are those where the filter's QP had no solution without slack (``feasible`
 from __future__ import annotations
 
 import argparse
-import gzip
-import json
 import math
 import shlex
 import sys
@@ -57,6 +55,8 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from mjcbf.bench import files
+from mjcbf.bench.machine import finish, machine_info
 from mjcbf.bench.report import FilterTally, fmt, percentile_us, table
 from mjcbf.errors import InvalidParameterError, MjcbfError
 from mjcbf.policies import HOLD, Policy, action_box, adversarial_policy, random_policy
@@ -67,6 +67,7 @@ from mjcbf.safety.wrapper import SafeActionWrapper
 Array = NDArray[np.float64]
 
 SCHEMA = "mjcbf.bench.wholebody/1"
+EPISODES = "episodes.json.gz"  # every episode's record (files.write_results)
 FILTERS = ("none", "sampled+limits")
 FILTER_NAMES = {"none": "no filter", "sampled+limits": "sampled-data + limits"}
 POLICIES = ("random", "adversarial")
@@ -548,7 +549,7 @@ def run(args: argparse.Namespace) -> int:
     frame_skip, timestep = int(probe.frame_skip), float(probe.model.opt.timestep)
     probe.close()
     command = command_of(args, out)
-    machine, code = report.machine_info(), report.code_info()  # the code the workers load
+    machine, code = machine_info(), report.code_info()  # the code the workers load
     tic = time.perf_counter()
     rows, episodes, timing = sweep(
         setup, n_episodes, args.backend, args.workers, args.address, progress=not args.quiet
@@ -575,7 +576,7 @@ def run(args: argparse.Namespace) -> int:
             "workers": args.workers,
             "backend": args.backend,
         },
-        "machine": machine,
+        "machine": finish(machine),
         "code": code,
         "wall_time_s": wall,
         "timing": timing,
@@ -586,14 +587,11 @@ def run(args: argparse.Namespace) -> int:
         "adversarial_share_met": share is not None and share >= ADVERSARIAL_SHARE_REQUIRED,
         "rows": rows,
         "files": {
-            "episodes": "episodes.json.gz",
+            "episodes": EPISODES,
             "plot": None if args.no_plots else "min_V_wholebody.png",
         },
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-    with gzip.open(out / "episodes.json.gz", "wt", encoding="utf-8") as f:
-        json.dump(episodes, f)
+    files.write_results(out, results, episodes, runs_name=EPISODES)
     table = markdown_table(rows)
     doc = (__doc__ or "").split("\n\n", 1)[-1]
     (out / "results.md").write_text(

@@ -263,8 +263,20 @@ class CBFFilter:
         use_shield = discretization == "sampled" and (
             shield == "on" or (shield == "auto" and self.box.bounded)
         )
+        prediction = (
+            OnePeriodPrediction(model, self.clearance, tau_d, int(period_steps))
+            if discretization == "sampled"
+            else None
+        )
         self.shield = (
-            BrakingShield(model, self.dynamics, self.clearance, self.box, int(period_steps))
+            BrakingShield(
+                model,
+                self.dynamics,
+                self.clearance,
+                self.box,
+                int(period_steps),
+                prediction=prediction,
+            )
             if use_shield
             else None
         )
@@ -279,15 +291,17 @@ class CBFFilter:
         self._compiled = self._packed if self._packed is not None else pack_obstacles(())
         self.condition: ContinuousCondition | SampledCondition = (
             SampledCondition(
-                self.alpha,
-                self.period,
-                OnePeriodPrediction(model, self.clearance, tau_d, int(period_steps)),
-                self._headways,
-                prune=self._packed is None,
+                self.alpha, self.period, prediction, self._headways, prune=self._packed is None
             )
-            if discretization == "sampled"
+            if prediction is not None
             else ContinuousCondition(self.alpha, self._rows)
         )
+        # û first, exactly: always with force limits (its clamped forces pass unchanged); sampled,
+        # after an answer that was û (one simulated period instead of nu + 1 or 2(nu + 1), which
+        # the shield's period check then reuses; while the filter acts, the QP comes first)
+        self._nominal_first = self.box.moves
+        self._sampled_nominal = prediction is not None
+        self._was_nominal = True  # the last answer was û (clipped to the box)
         # γ of a linear α(h̃) = γ h̃ for the compiled paths (continuous rows, solver "auto"):
         # one row solved in the kernel, or several rows from the kernel; None: the general path
         compiled = (
@@ -336,6 +350,7 @@ class CBFFilter:
         """Forget the previous answer (call at the start of an episode)."""
         with self._busy:
             self._last_u = None
+            self._was_nominal = True
             if self.shield is not None:
                 self.shield.forget()
 
@@ -482,7 +497,8 @@ class CBFFilter:
             self._check_timestep()
         lo, hi = self._box_at(data)
         known: tuple[Array, Array] | None = None  # (h̃, V) at the state, once computed
-        if self.box.moves:  # force limits: û passes unchanged when its own forces are safe
+        if self._nominal_first or (self._sampled_nominal and self._was_nominal):
+            # û passes unchanged when its own (clamped) forces are safe
             passes, known = self._nominal_passes(data, u_hat, lo, hi)
             if passes:
                 u = self._clip(u_hat, *self._static_box())
@@ -502,6 +518,7 @@ class CBFFilter:
             qp, headways = self._build_qp(data, u_obj, solution.u, headways, box=(lo, hi))
             solution = self._solve(qp)
         self._last_u = solution.u if self.condition.relinearizes else None
+        self._was_nominal = bool(np.array_equal(solution.u, self._clip(u_obj, lo, hi)))
         return self._finish(data, u_hat, solution, headways)
 
     def _finish(

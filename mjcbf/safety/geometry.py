@@ -258,7 +258,7 @@ class PointObstacles(Constraint):
 
     def travel_gains(self, data: mujoco.MjData) -> Array:
         """‖J‖₂ of the point for every obstacle (the point's displacement in any direction)."""
-        gain = float(np.linalg.norm(self.dynamics.jacobian(data), 2))
+        gain = kernels.spectral_norm(self.dynamics.jacobian(data))
         return np.full(self.size, gain)
 
     def jacobian(self, data: mujoco.MjData, V: Array, G: Array) -> None:
@@ -337,7 +337,7 @@ def geom_travel_gain(model: mujoco.MjModel, data: mujoco.MjData, geom: int) -> f
     jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
     mujoco.mj_jacGeom(model, data, jacp, jacr, geom)
     radius = float(model.geom_rbound[geom])
-    return float(np.linalg.norm(jacp, 2)) + radius * float(np.linalg.norm(jacr, 2))
+    return kernels.spectral_norm(jacp) + radius * kernels.spectral_norm(jacr)
 
 
 def _normal(segment: Array, dist: float, centres: Array) -> Array:
@@ -388,7 +388,7 @@ class PointGeoms(Constraint):
 
     def travel_gains(self, data: mujoco.MjData) -> Array:
         """‖J_p‖₂ of the point plus :func:`geom_travel_gain` of each obstacle geom."""
-        point = float(np.linalg.norm(self.dynamics.jacobian(data), 2))
+        point = kernels.spectral_norm(self.dynamics.jacobian(data))
         return np.array([point + geom_travel_gain(self.model, data, g) for g in self.geoms])
 
 
@@ -580,5 +580,42 @@ class Clearance:
         worst = math.inf
         for c, sl in zip(self.constraints, self.slices, strict=True):
             gains = c.travel_gains(data)
-            worst = min(worst, float(np.min(V[sl] - 2.0 * gains * speed / rate)))
+            margin = float(np.min(V[sl] - 2.0 * gains * speed / rate))
+            if math.isnan(margin):  # no bound: it fails the caller's check
+                return margin
+            worst = min(worst, margin)
         return worst
+
+
+class MinDistance:
+    """min over the barriers of V at one ``MjData`` [m], for the loops that measure it after
+    every physics step (the shield's rollouts). The paper's case reads the point's position
+    through a view of ``data`` taken once and calls the compiled kernel; every other case is
+    ``Clearance.min_distance``. Call after ``mj_kinematics``.
+
+    Args:
+        clearance: The barriers.
+        data: The ``MjData`` it measures (a scratch of the caller's).
+    """
+
+    def __init__(self, clearance: Clearance, data: mujoco.MjData) -> None:
+        self.clearance, self.data = clearance, data
+        self._bind()
+
+    def _bind(self) -> None:
+        point = self.clearance.point_only
+        self._point = None if point is None else point.dynamics.position(self.data)  # a view
+        self._packed = None if point is None else point.packed
+
+    def __getstate__(self) -> dict[str, object]:
+        return {"clearance": self.clearance, "data": self.data}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        """After unpickling or copying: the view is taken again, of the new ``data``."""
+        self.__dict__.update(state)
+        self._bind()
+
+    def __call__(self) -> float:
+        if self._point is not None and self._packed is not None:
+            return float(kernels.min_distance(self._point, *self._packed))
+        return self.clearance.min_distance(self.data)

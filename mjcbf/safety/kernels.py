@@ -336,3 +336,25 @@ def usable(qpos, qvel, mocap_pos, mocap_quat):
         and within(mocap_pos, _LARGEST)
         and within(mocap_quat, _LARGEST)
     )
+
+
+_GAIN_SLACK = 1.0 + 1e-12  # rounds the spectral norm up: it bounds a displacement from above
+
+
+@njit(cache=True, nogil=True)
+def spectral_norm(J):
+    """‖J‖₂ of a translational Jacobian, shape (3, n) [m/rad]: J scaled by its largest entry s,
+    then s times the root of the largest eigenvalue of the 3×3 Gram matrix J Jᵀ (LAPACK's
+    symmetric eigensolver, backward stable: error ~1e-16 relative), rounded up by 1e-12
+    relative. inf when J has a non-finite entry (no bound: the caller's check fails). An SVD
+    gives the same to rounding and costs ~20 µs from Python; this is one compiled call."""
+    s = 0.0
+    for x in J.flat:
+        if not abs(x) <= 1.7976931348623157e308:  # NaN or inf
+            return np.inf
+        s = max(s, abs(x))
+    if s == 0.0:
+        return 0.0
+    K = J / s
+    top = np.linalg.eigvalsh(K @ K.T)[-1]
+    return s * math.sqrt(max(top, 0.0)) * _GAIN_SLACK

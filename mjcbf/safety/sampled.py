@@ -104,7 +104,11 @@ class OnePeriodPrediction:
         self.tau_d, self.n_steps = tau_d, int(n_steps)
         self._scratch = mujoco.MjData(model)
         self._spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)  # everything mj_step reads
-        self._state = np.zeros(mujoco.mj_stateSize(model, self._spec))
+        size = mujoco.mj_stateSize(model, self._spec)
+        self._state = np.zeros(size)
+        # the last simulated period: its start, ctrl, end state and min over its steps of V
+        self._last_start, self._last_end = np.full(size, np.nan), np.zeros(size)
+        self._last_u, self._last_min_V = np.full(model.nu, np.nan), -np.inf
         lo, self._hi = ctrlrange_clamp(model)  # MuJoCo clamps ctrl here
         span = np.where(np.isfinite(self._hi - lo), self._hi - lo, 1.0)
         self._eps = FD_STEP * np.where(span > 0.0, span, 1.0)
@@ -113,6 +117,7 @@ class OnePeriodPrediction:
         """(h̃ at the period's end (m,), V after each physics step (N·m,)) from the state saved
         by ``linearize``, with ctrl u held."""
         m, s, clearance = self.model, self._scratch, self.clearance
+        self._last_start[:] = np.nan  # no record while this period is being simulated
         mujoco.mj_setState(m, s, self._state, self._spec)
         s.ctrl[:] = u
         clear_instabilities(s)
@@ -128,7 +133,21 @@ class OnePeriodPrediction:
             clearance.headways(s, self.tau_d, h, out, j == last)
         if instabilities(s):  # MuJoCo reset the unstable scratch data: fail closed
             h[:], V[:] = -np.inf, -np.inf
+        self._last_u[:] = u
+        mujoco.mj_getState(m, s, self._last_end, self._spec)
+        self._last_min_V = float(V.min()) if V.size else np.inf
+        self._last_start[:] = self._state  # last: the record is whole
         return h, V
+
+    def simulated(self, start: Array, u: Array, end: Array) -> float | None:
+        """If the last simulated period began at the integration state ``start`` with ctrl ``u``:
+        its end state x_{k+N}(u), copied into ``end``, and min over its physics steps of V [m]
+        (−inf when MuJoCo found it unstable). None otherwise. The shield's period check reuses
+        the period that the nominal check has just simulated (the same ``mj_step`` calls)."""
+        if not (np.array_equal(start, self._last_start) and np.array_equal(u, self._last_u)):
+            return None
+        end[:] = self._last_end
+        return self._last_min_V
 
     def predict(self, data: mujoco.MjData, u: Array) -> tuple[Array, Array]:
         """(h̃ at the period's end, V after each physics step) with ctrl u held, from the state of

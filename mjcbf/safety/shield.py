@@ -46,8 +46,13 @@ from numpy.typing import NDArray
 
 from mjcbf.safety.bounds import CtrlBox
 from mjcbf.safety.dynamics import AffineDynamics
-from mjcbf.safety.geometry import Clearance
-from mjcbf.safety.sampled import clear_instabilities, instabilities, usable_state
+from mjcbf.safety.geometry import Clearance, MinDistance
+from mjcbf.safety.sampled import (
+    OnePeriodPrediction,
+    clear_instabilities,
+    instabilities,
+    usable_state,
+)
 from mjcbf.validate import positive
 
 Array = NDArray[np.float64]
@@ -101,6 +106,8 @@ class BrakingShield:
         horizon: Longest braking rollout [s].
         rest_speed: ‖q̇‖∞ below which the arm counts as at rest [rad/s or m/s].
         max_rate: k_max, the largest braking rate [1/s].
+        prediction: The sampled-data condition's one-period prediction, whose last simulated
+            period the period check reuses when it is the same (start, ctrl); None: none.
     """
 
     def __init__(
@@ -113,8 +120,10 @@ class BrakingShield:
         horizon: float = 3.0,
         rest_speed: float = 1e-3,
         max_rate: float = 100.0,
+        prediction: OnePeriodPrediction | None = None,
     ) -> None:
         self.model, self.dynamics, self.clearance, self.box = model, dynamics, clearance, box
+        self.prediction = prediction
         self.n_steps = int(period_steps)
         self.period = float(model.opt.timestep) * self.n_steps  # T [s]
         self.hold_periods = max(1, round(BRAKE_HOLD / self.period))  # H
@@ -124,6 +133,7 @@ class BrakingShield:
         self.rest_speed = positive("rest_speed", rest_speed, "[rad/s]")
         self._max_holds = max(1, int(np.ceil(self.horizon / hold)))
         self._scratch = mujoco.MjData(model)
+        self._min_V = MinDistance(clearance, self._scratch)  # V after each physics step
         self._spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
         size = mujoco.mj_stateSize(model, self._spec)
         self._start, self._next = np.zeros(size), np.zeros(size)
@@ -131,6 +141,8 @@ class BrakingShield:
         self._held = np.zeros(model.nu)  # the braking plan's ctrl in its current hold
         self._phase = 0  # control periods of the current hold done (0: a new hold starts)
         self._Mqd, self._c = np.zeros(model.nv), np.zeros(model.nv)
+        # where the holding ctrl must lie at rest: the box less (1 − HOLD_FRACTION) of its span
+        self._hold_box = None if box.moves else _hold_box(*box.at(self._scratch))
         self._B_pinv: Array | None = None
 
     # -- the braking controller -------------------------------------------------------------
@@ -170,8 +182,8 @@ class BrakingShield:
         m = self.model
         if not usable_state(s):  # MuJoCo's first step would reset it: proves nothing
             return Certificate(False, math.nan, 0.0, "unstable")
-        min_V = self.clearance.min_distance(s)
-        if min_V < MARGIN:
+        min_V = self._min_V()
+        if not min_V >= MARGIN:  # NaN fails too
             return Certificate(False, min_V, 0.0, "violation")
         n_hold = self.hold_periods * self.n_steps
         for hold in range(self._max_holds):
@@ -181,11 +193,10 @@ class BrakingShield:
             if rest is not None:
                 return rest._replace(min_V=min(min_V, rest.min_V), stop_time=t)
             s.ctrl[:] = u
-            for _ in range(n_hold):
-                V = self._physics_step()
-                min_V = min(min_V, V)
-                if V < MARGIN:
-                    return Certificate(False, min_V, t, "violation")
+            lowest = self._steps(n_hold)
+            min_V = min(min_V, lowest)
+            if lowest < MARGIN:
+                return Certificate(False, min_V, t, "violation")
             mujoco.mj_forward(m, s)
         return Certificate(False, min_V, self.horizon, "horizon")
 
@@ -200,36 +211,44 @@ class BrakingShield:
         if 2.0 * speed > SETTLE_TRAVEL * self.rate:
             return None
         at_rest = float(np.max(np.abs(s.qvel))) <= self.rest_speed
-        lo, hi = self.box.at(s)
-        span = np.where(np.isfinite(hi - lo), hi - lo, 0.0)
-        shrink = (1.0 - HOLD_FRACTION) * span / 2.0
-        if np.any(raw < lo + shrink) or np.any(raw > hi - shrink):
+        lo, hi = self._hold_box if self._hold_box is not None else _hold_box(*self.box.at(s))
+        if np.any(raw < lo) or np.any(raw > hi):
             return Certificate(False, np.inf, 0.0, "hold") if at_rest else None
-        V = self.clearance.min_distance(s)
-        if self.clearance.settled_margin(s, speed, self.rate) < MARGIN:
+        V = self._min_V()
+        if not self.clearance.settled_margin(s, speed, self.rate) >= MARGIN:  # NaN fails
             return Certificate(False, V, 0.0, "violation") if at_rest else None
         return Certificate(True, V, 0.0, "rest")
 
     def _period(self, u: Array) -> bool:
         """One period from the saved start state with u held, its end state into ``_next``;
         True when V ≥ ε after every physics step of it."""
+        if self.prediction is not None:  # the nominal check may have just simulated it
+            min_V = self.prediction.simulated(self._start, u, self._next)
+            if min_V is not None:
+                return min_V >= MARGIN
         m, s = self.model, self._scratch
         mujoco.mj_setState(m, s, self._start, self._spec)
         s.ctrl[:] = u
         clear_instabilities(s)
-        safe = True
-        for _ in range(self.n_steps):
-            safe = self._physics_step() >= MARGIN and safe
-        safe = safe and not instabilities(s)
+        safe = self._steps(self.n_steps) >= MARGIN and not instabilities(s)
         mujoco.mj_getState(m, s, self._next, self._spec)
         return safe
 
-    def _physics_step(self) -> float:
-        """One ``mj_step`` of the scratch data; min over obstacles of V after it [m]."""
-        s = self._scratch
-        mujoco.mj_step(self.model, s)
-        mujoco.mj_kinematics(self.model, s)
-        return self.clearance.min_distance(s)
+    def _steps(self, n: int) -> float:
+        """Up to n ``mj_step`` of the scratch data with its ctrl held; min over them of V after
+        each physics step [m], −inf for a NaN V (fails closed). It stops at the first V < ε
+        (that period or rollout fails)."""
+        m, s, min_V_of = self.model, self._scratch, self._min_V
+        lowest = math.inf
+        for _ in range(n):
+            mujoco.mj_step(m, s)
+            mujoco.mj_kinematics(m, s)
+            V = min_V_of()
+            if not V >= lowest:  # lower, or NaN
+                lowest = V if V == V else -math.inf
+                if not lowest >= MARGIN:
+                    break
+        return lowest
 
     def _next_is_certified(self, u: Array) -> bool:
         """u keeps V ≥ ε over the period and x_{k+1}(u) is certified."""
@@ -260,7 +279,9 @@ class BrakingShield:
             else:
                 lo_w = mid
         if hi_w == 1.0:  # on the plan: one period further into its hold
-            self._period(u_b)
+            if not self._period(u_b):  # never from a certified x_k, unless mj_step is not
+                self.forget()  # deterministic: say so and brake
+                return ShieldResult(u=u_b, weight=1.0, certified=False)
             return self._accept(u_b, 1.0, phase=(self._phase + 1) % self.hold_periods)
         chosen = u + hi_w * (u_b - u)
         self._period(chosen)  # leave x_{k+1}(chosen) in _next (the last check may differ)
@@ -276,3 +297,11 @@ class BrakingShield:
         self._certified_next[:] = self._next
         self._phase = phase
         return ShieldResult(u=u, weight=weight, certified=True)
+
+
+def _hold_box(lo: Array, hi: Array) -> tuple[Array, Array]:
+    """The ctrl box shrunk by (1 − ``HOLD_FRACTION``)/2 of its span at each side (an infinite
+    side stays infinite) [ctrl units]."""
+    span = np.where(np.isfinite(hi - lo), hi - lo, 0.0)
+    shrink = (1.0 - HOLD_FRACTION) * span / 2.0
+    return lo + shrink, hi - shrink
