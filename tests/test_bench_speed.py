@@ -186,3 +186,19 @@ def test_the_async_vector_throughput_is_measured(
     assert vector["ratio_2_over_1"] == pytest.approx(rates["2"] / rates["1"])
     assert vector["met"] == (vector["ratio_2_over_1"] >= 1.7)
     assert "2 workers / 1" in (quick_run[0] / "results.md").read_text(encoding="utf-8")
+
+
+def test_the_peers_live_outside_the_package(
+    quick_run: tuple[Path, dict[str, Any], int], tmp_path: Path
+) -> None:
+    """The peer comparison is the repository's benchmarks/speed_peers.py: loaded in a checkout
+    (the quick run has its cases), and without that file the peers are skipped with the reason."""
+    assert (
+        speed.PEERS_FILE.name == "speed_peers.py" and speed.PEERS_FILE.parent.name == "benchmarks"
+    )
+    assert any(c["group"] == "peer" for c in quick_run[1]["cases"])
+    module, missing = speed.load_peers(tmp_path / "none.py")
+    assert module is None and "run mjcbf bench speed from a checkout" in missing
+    import mjcbf.bench.speed as product
+
+    assert not hasattr(product, "QpsolversPeer") and not hasattr(product, "build_peers")
