@@ -6,7 +6,8 @@ PY := $(VENV)/bin/python
 GL_STAMP := $(VENV)/.stamp-gl
 # dev: tests and lint; ray: the Ray backend of `mjcbf bench violations` (tested);
 # rl: Stable-Baselines3 and torch for `mjcbf bench rl` (tested);
-# peers: the alternatives `mjcbf bench speed` compares with (cvxpy, cbfpy + JAX), for `make bench`.
+# peers: the alternatives `mjcbf bench speed` compares with (cvxpy, cbfpy + JAX), for `make bench`
+# (the comparison itself is benchmarks/speed_peers.py, not part of the installed package).
 EXTRAS ?= dev,ray,rl
 STAMP = $(VENV)/.stamp-install-$(EXTRAS)
 

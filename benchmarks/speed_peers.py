@@ -100,7 +100,7 @@ class CvxpyPeer:
             import cvxpy as cp
         except ImportError as err:
             raise PeerUnavailable(
-                f"cvxpy is not installed ({err}); pip install mjcbf[peers]"
+                f"cvxpy is not installed ({err}); pip install -e '.[peers]' in the checkout"
             ) from err
         if solver not in cp.installed_solvers():
             raise PeerUnavailable(f"cvxpy has no solver {solver!r} here")
@@ -229,14 +229,15 @@ class CbfpyPeer:
             from cbfpy import CBF
         except ImportError as err:
             raise PeerUnavailable(
-                f"cbfpy/jax are not installed ({err}); pip install mjcbf[peers]"
+                f"cbfpy/jax are not installed ({err}); pip install -e '.[peers]' in the checkout"
             ) from err
         if backend == "elastiqp":
             try:
                 import elastiqp.jax  # noqa: F401
             except ImportError as err:
                 raise PeerUnavailable(
-                    f"elastiqp[jax] is not installed ({err}); pip install mjcbf[peers]"
+                    f"elastiqp[jax] is not installed ({err}); "
+                    "pip install -e '.[peers]' in the checkout"
                 ) from err
         self.backend, self.solver_tol = backend, solver_tol
         bounds = problem.cbf.bounds if problem.bounded else None

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -193,12 +194,18 @@ def test_the_peers_live_outside_the_package(
 ) -> None:
     """The peer comparison is the repository's benchmarks/speed_peers.py: loaded in a checkout
     (the quick run has its cases), and without that file the peers are skipped with the reason."""
-    assert (
-        speed.PEERS_FILE.name == "speed_peers.py" and speed.PEERS_FILE.parent.name == "benchmarks"
-    )
+    assert speed.PEERS_FILE.is_file() and speed.PEERS_FILE.parent.name == "benchmarks"
     assert any(c["group"] == "peer" for c in quick_run[1]["cases"])
     module, missing = speed.load_peers(tmp_path / "none.py")
     assert module is None and "run mjcbf bench speed from a checkout" in missing
     import mjcbf.bench.speed as product
 
     assert not hasattr(product, "QpsolversPeer") and not hasattr(product, "build_peers")
+
+
+def test_a_broken_peer_file_is_a_skip_with_its_reason(tmp_path: Path) -> None:
+    broken = tmp_path / "speed_peers.py"
+    broken.write_text("raise RuntimeError('no peers today')\n", encoding="utf-8")
+    module, missing = speed.load_peers(broken)
+    assert module is None and "RuntimeError: no peers today" in missing
+    assert "mjcbf_speed_peers" not in sys.modules  # no half-loaded module left behind

@@ -245,6 +245,19 @@ def _shielded_arm(gravity: float) -> tuple[CBFFilter, mujoco.MjModel]:
     return cbf, model
 
 
+def _counting(
+    simulated: Callable[[np.ndarray, np.ndarray, np.ndarray], float | None], hits: list[bool]
+) -> Callable[[np.ndarray, np.ndarray, np.ndarray], float | None]:
+    """``OnePeriodPrediction.simulated`` that also records whether it found the period."""
+
+    def counted(start: np.ndarray, u: np.ndarray, end: np.ndarray) -> float | None:
+        found = simulated(start, u, end)
+        hits.append(found is not None)
+        return found
+
+    return counted
+
+
 def test_reusing_the_nominal_checks_period_changes_no_answer() -> None:
     """The shield's period check of an answer that is û reuses the sampled filter's own check of
     û (the same start state and ctrl): along closed loops, a filter that reuses it and one that
@@ -255,6 +268,10 @@ def test_reusing_the_nominal_checks_period_changes_no_answer() -> None:
         plain, _ = _shielded_arm(gravity)
         assert cbf.shield is not None and plain.shield is not None
         plain.shield.prediction = None  # every period simulated by the shield itself
+        prediction = cbf.shield.prediction
+        assert prediction is not None
+        hits: list[bool] = []
+        prediction.simulated = _counting(prediction.simulated, hits)  # type: ignore[method-assign,assignment]
         rng = np.random.default_rng(7)
         for _episode in range(3):
             data = mujoco.MjData(model)
@@ -271,11 +288,11 @@ def test_reusing_the_nominal_checks_period_changes_no_answer() -> None:
                 np.testing.assert_array_equal(
                     cbf.shield._certified_next, plain.shield._certified_next
                 )
-                reused_calls += a.status == "nominal"
                 data.ctrl[:] = a.u
                 for _ in range(cbf.shield.n_steps):
                     mujoco.mj_step(model, data)
-    assert reused_calls > 50  # the reuse was exercised
+        reused_calls += sum(hits)
+    assert reused_calls > 50  # the period was reused, not only offered
 
 
 def test_a_nan_distance_fails_the_period_check() -> None:
@@ -289,9 +306,13 @@ def test_a_nan_distance_fails_the_period_check() -> None:
     mujoco.mj_getState(model, data, shield._start, shield._spec)
     shield.prediction = None
     assert shield._period(np.zeros(2))  # far from the obstacle: the period passes
+    probe = shield._min_V
     shield._min_V = lambda: math.nan  # type: ignore[assignment]
     assert not shield._period(np.zeros(2))
     assert not shield._rollout_from(shield._start).certified
+    shield._min_V = probe  # the real probe reads a NaN point as NaN, not as far away
+    shield._scratch.site_xpos[:] = np.nan
+    assert math.isnan(probe())
 
 
 def test_the_rollouts_distance_probe_follows_a_copied_filter() -> None:
@@ -309,3 +330,15 @@ def test_the_rollouts_distance_probe_follows_a_copied_filter() -> None:
         assert probe.data is scratch and np.shares_memory(probe._point, scratch.site_xpos)
         assert not np.shares_memory(probe._point, cbf.shield._scratch.site_xpos)
         assert shield.prediction is condition.prediction
+
+
+def test_the_ground_truth_reads_a_nan_state_as_unmeasurable() -> None:
+    """The monitor (the benchmarks' ground truth) never reads a NaN point as far away: a NaN
+    qpos gives −inf (counted as a violation), like a NaN pose of a measured geom."""
+    model = build_model(ArmParameters(gear=40.0))
+    monitor = SafetyMonitor(model, [OBSTACLE], point="end_effector")
+    data = mujoco.MjData(model)
+    data.qpos[:] = (-1.0, 0.3)
+    assert 0.0 < monitor.distance(data) < np.inf
+    data.qpos[:] = np.nan
+    assert monitor.distance(data) == -np.inf

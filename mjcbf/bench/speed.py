@@ -725,7 +725,8 @@ def evaluate_targets(
             record["value"] = None
             record["met"] = None
             why = " (--quick runs one cbfpy configuration)" if quick else ""
-            record["reason"] = reasons.get(missing, f"{missing} was not measured in this run{why}")
+            fallback = reasons.get("peers", f"{missing} was not measured in this run{why}")
+            record["reason"] = reasons.get(missing, fallback)  # "peers": all were skipped
         out.append(record)
     return out
 
@@ -967,7 +968,11 @@ def load_peers(path: Path = PEERS_FILE) -> tuple[Any, str]:
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as err:  # a broken peer file is reported, not fatal
+        del sys.modules[spec.name]
+        return None, f"{path} failed to load: {type(err).__name__}: {err}"
     return module, ""
 
 

@@ -633,8 +633,10 @@ def size_of(
 
 
 def resolve_suite(args: argparse.Namespace) -> None:
-    """Fill in ``--suite`` (wholebody when --env, --robot or --obstacle is given, else
-    random-starts) and the wholebody defaults of ``--env`` and ``--robot``, in place."""
+    """Fill in ``--suite`` in place: wholebody when one of its options is given (``--env``,
+    ``--robot``, ``--obstacle``, ``--self-collision``, ``--joint-limits``, ``--time-headway``,
+    ``--alpha``), else random-starts; for wholebody, the defaults of ``WHOLEBODY_DEFAULTS``.
+    Those options with another ``--suite`` are refused."""
     given = [k for k in WHOLEBODY_DEFAULTS if getattr(args, k) is not None]
     given += [k for k in _WHOLEBODY_FLAGS if getattr(args, k)]
     if args.suite is None:
@@ -645,9 +647,10 @@ def resolve_suite(args: argparse.Namespace) -> None:
             f"{options}: options of --suite wholebody (an env of your own), not of --suite "
             f"{args.suite}"
         )
-    for key, value in WHOLEBODY_DEFAULTS.items():
-        if getattr(args, key) is None:
-            setattr(args, key, value)
+    if args.suite == "wholebody":
+        for key, value in WHOLEBODY_DEFAULTS.items():
+            if getattr(args, key) is None:
+                setattr(args, key, value)
 
 
 def suite_folder(args: argparse.Namespace) -> Path:

@@ -309,12 +309,16 @@ def witness_segment(p, kinds, geoms, dims, sizes, k, out):
 
 @njit(cache=True, nogil=True)
 def min_distance(p, kinds, geoms, dims, sizes):
-    """min over obstacles of V at p [m] (negative inside)."""
+    """min over obstacles of V at p [m] (negative inside); NaN when a V is NaN (a NaN p: no
+    distance, never read as far)."""
     n = np.zeros(3)
     best = np.inf
     for i in range(kinds.shape[0]):
         V, _ = _surface(p, kinds[i], geoms[i], dims[i], sizes[i], n)
-        best = min(best, V)
+        if not V >= best:  # lower, or NaN
+            if V != V:
+                return V
+            best = V
     return best
 
 

@@ -99,17 +99,17 @@ class SafetyMonitor:
         if self.robot is None:
             p = np.asarray(data.site_xpos[self.id] if self.kind == "site" else data.xpos[self.id])
             if self.python:  # a NaN p gives NaN: unmeasurable, caught at the end
-                worst = min(worst, float(kernels.min_distance(p, *self._packed)))
+                worst = _least(worst, float(kernels.min_distance(p, *self._packed)))
             if self.geoms:
                 if not np.isfinite(p).all():
                     return -np.inf
                 from mjcbf.safety.shapes import point_geom_distance
 
                 for g in self.geoms:
-                    worst = min(worst, point_geom_distance(m, data, g, p, self._n, self._w))
+                    worst = _least(worst, point_geom_distance(m, data, g, p, self._n, self._w))
         else:
             for a, b in self.pairs:
-                worst = min(worst, mujoco.mj_geomDistance(m, data, a, b, _FAR, None))
+                worst = _least(worst, mujoco.mj_geomDistance(m, data, a, b, _FAR, None))
             if self.python:
                 from mjcbf.safety.shapes import point_geom_distance
 
@@ -118,10 +118,15 @@ class SafetyMonitor:
                         assert isinstance(s, Sphere)
                         centre = np.asarray(s.center, dtype=np.float64)
                         d = point_geom_distance(m, data, g, centre, self._n, self._w)
-                        worst = min(worst, d - s.radius)
+                        worst = _least(worst, d - s.radius)
         if self.joint_limits:
             for j in self._limited:
                 q = float(data.qpos[m.jnt_qposadr[j]])
                 lo, hi = m.jnt_range[j]
-                worst = min(worst, q - lo, hi - q)
+                worst = _least(worst, _least(q - lo, hi - q))
         return float(worst) if worst == worst else -np.inf  # NaN: unmeasurable, not safe
+
+
+def _least(a: float, b: float) -> float:
+    """min(a, b), NaN when either is NaN (Python's min keeps its first argument against a NaN)."""
+    return a if a != a or a <= b else b

@@ -212,7 +212,7 @@ class BrakingShield:
             return None
         at_rest = float(np.max(np.abs(s.qvel))) <= self.rest_speed
         lo, hi = self._hold_box if self._hold_box is not None else _hold_box(*self.box.at(s))
-        if np.any(raw < lo) or np.any(raw > hi):
+        if not (np.all(raw >= lo) and np.all(raw <= hi)):  # saturated (or NaN)
             return Certificate(False, np.inf, 0.0, "hold") if at_rest else None
         V = self._min_V()
         if not self.clearance.settled_margin(s, speed, self.rate) >= MARGIN:  # NaN fails
@@ -284,7 +284,10 @@ class BrakingShield:
                 return ShieldResult(u=u_b, weight=1.0, certified=False)
             return self._accept(u_b, 1.0, phase=(self._phase + 1) % self.hold_periods)
         chosen = u + hi_w * (u_b - u)
-        self._period(chosen)  # leave x_{k+1}(chosen) in _next (the last check may differ)
+        # again, to leave x_{k+1}(chosen) in _next (the last check may have been another λ)
+        if not self._period(chosen):  # passed in the bisection: only if mj_step is not
+            self.forget()  # deterministic; say so and brake
+            return ShieldResult(u=u_b, weight=1.0, certified=False)
         return self._accept(chosen, hi_w, phase=0)
 
     def forget(self) -> None:
