@@ -108,3 +108,15 @@ def test_results_files_round_trip_and_are_reproducible(tmp_path: Path) -> None:
     assert files.read_runs(tmp_path / "a") == runs
     assert first[1].read_bytes() == second[1].read_bytes()  # no timestamp in the gzip header
     assert json.loads(first[0].read_text()) == {"schema": "x"}
+
+
+def test_the_readmes_certified_table_is_the_committed_results() -> None:
+    """README's table of the certified suite is rendered from the committed results.json rows
+    (1 ms first), so it cannot drift from them."""
+    root = Path(__file__).resolve().parents[1]
+    results = root / "benchmarks" / "results"
+    rows = []
+    for folder in ("certified-1ms", "certified"):
+        rows += json.loads((results / folder / "results.json").read_text(encoding="utf-8"))["rows"]
+    assert len(rows) == 20
+    assert certified.readme_table(rows) in (root / "README.md").read_text(encoding="utf-8")

@@ -422,6 +422,45 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     )
 
 
+README_HEADER = (
+    "case | filter | violating episodes | violating steps | min V [m] | infeasible steps"
+    " | mean correction | filter / env step"
+).split(" | ")
+
+
+def _spaced(n: int) -> str:
+    """An integer with thin spaces between the thousands (``34 276``)."""
+    return f"{n:,}".replace(",", " ")
+
+
+def readme_table(rows: Sequence[dict[str, Any]]) -> str:
+    """The README's table of the certified suite, from results.json rows (in their order): the
+    README shows this, and a test checks that it still matches the committed results."""
+    lines = []
+    for r in rows:
+        name = FILTER_NAMES[r["filter"]]
+        timing = "–"
+        if r["filter_us_median"] is not None:
+            timing = (
+                f"{r['filter_us_median']:.0f} / {r['env_step_us_median']:.0f} µs = "
+                f"{r['filter_over_env_step']:.1f}x"
+            )
+        infeasible = r["infeasible_steps"]
+        lines.append(
+            (
+                f"{r['env']} {r['period_ms']} ms",
+                f"**{name}**" if r["filter"] == "sampled+limits" else name,
+                f"{r['violating_episodes']} / {r['episodes']}",
+                _spaced(r["violation_steps"]),
+                f"{r['min_V_m']:+.3g}",
+                "–" if infeasible is None else _spaced(infeasible),
+                fmt(r["mean_correction"], ".3f"),
+                timing,
+            )
+        )
+    return table(README_HEADER, lines)
+
+
 def plot_min_V(
     rows: Sequence[dict[str, Any]], records: Sequence[dict[str, Any]], path: Any
 ) -> None:
@@ -458,7 +497,7 @@ def run(args: argparse.Namespace) -> int:
     n_episodes, duration = size_of(args, DEFAULT_SIZE, QUICK_SIZE, DEFAULT_SIZE)
     out = suite_folder(args)
     case_list = cases(args.periods, args.envs)
-    machine = machine_info()
+    machine, code = machine_info(), report.code_info()  # before: the code that runs
     tic = time.perf_counter()
     rows, records, starts = sweep(
         case_list,
@@ -487,7 +526,7 @@ def run(args: argparse.Namespace) -> int:
             "alpha_per_s": ALPHA,
         },
         "machine": finish(machine),
-        "code": report.code_info(),
+        "code": code,
         "wall_time_s": wall,
         "rows": rows,
     }
