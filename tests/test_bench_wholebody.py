@@ -171,3 +171,13 @@ def test_own_env_options_with_another_suite_are_refused(
         "--env: options of --suite wholebody (an env of your own), not of --suite certified" in err
     )
     assert not out.exists()
+
+
+def test_an_unknown_env_id_is_one_line_naming_env(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "never"
+    assert main(["bench", "violations", "--env", "Nope-v0", "--quick", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--env 'Nope-v0'" in err and "Traceback" not in err
+    assert not out.exists()

@@ -435,49 +435,57 @@ class EnvStepCase:
         self._next_action()
 
 
+ENV_POLICIES = {  # what EnvStepCase's policies are, for results.json
+    "pd": "PD kp=4, kd=2 to r=[-pi/2, 0], untimed",
+    "random": "uniform in [-1, 1] per step (seed 0), from the env's random resets",
+}
+
+
 def env_cases() -> tuple[list[Case], list[EnvStepCase]]:
-    """Raw and wrapped ``env.step``: sampled without and with the braking shield (the wrapper's
-    default under ctrl bounds), and continuous."""
+    """Raw and wrapped ``env.step``: with the PD, sampled without and with the braking shield
+    (the wrapper's default under ctrl bounds) and continuous; with random actions, raw and the
+    default."""
     cases, envs = [], []
-    for key, label, wrapper, shield in (
-        ("env_step_raw", "env.step, TwoLinkArm-v0 raw", None, "off"),
-        ("env_step_wrapped", "env.step, SafeActionWrapper (sampled, no shield)", "sampled", "off"),
+    for key, label, wrapper, shield, policy in (
+        ("env_step_raw", "env.step, TwoLinkArm-v0 raw", None, "off", "pd"),
+        (
+            "env_step_wrapped",
+            "env.step, SafeActionWrapper (sampled, no shield)",
+            "sampled",
+            "off",
+            "pd",
+        ),
         (
             "env_step_wrapped_shield",
             "env.step, SafeActionWrapper (sampled + braking shield, default)",
             "sampled",
             "on",
+            "pd",
         ),
         (
             "env_step_wrapped_continuous",
             "env.step, SafeActionWrapper (continuous)",
             "continuous",
             "off",
+            "pd",
         ),
-    ):
-        env = EnvStepCase(wrapper, shield)
-        info = {
-            "wrapper": wrapper,
-            "shield": shield,
-            "nominal": "PD kp=4, kd=2 to r=[-pi/2, 0], untimed",
-        }
-        cases.append(Case(key, label, "env", env.step, info=info, before_round=env.reset))
-        envs.append(env)
-    for key, label, wrapper, shield in (
-        ("env_step_raw_random", "env.step, TwoLinkArm-v0 raw, random actions", None, "off"),
+        (
+            "env_step_raw_random",
+            "env.step, TwoLinkArm-v0 raw, random actions",
+            None,
+            "off",
+            "random",
+        ),
         (
             "env_step_wrapped_shield_random",
             "env.step, SafeActionWrapper (default), random actions",
             "sampled",
             "on",
+            "random",
         ),
     ):
-        env = EnvStepCase(wrapper, shield, policy="random")
-        info = {
-            "wrapper": wrapper,
-            "shield": shield,
-            "nominal": "uniform in [-1, 1] per step (seed 0), from the env's random resets",
-        }
+        env = EnvStepCase(wrapper, shield, policy)
+        info = {"wrapper": wrapper, "shield": shield, "nominal": ENV_POLICIES[policy]}
         cases.append(Case(key, label, "env", env.step, info=info, before_round=env.reset))
         envs.append(env)
     return cases, envs

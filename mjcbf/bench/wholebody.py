@@ -99,7 +99,10 @@ class Setup:
 
 def make_env(env_id: str) -> Any:
     """The unwrapped MuJoCo env of ``env_id`` (``import mjcbf`` has registered ours)."""
-    env = gym.make(env_id).unwrapped
+    try:
+        env = gym.make(env_id).unwrapped
+    except gym.error.Error as err:  # unknown id, or a version that is not registered
+        raise InvalidParameterError(f"--env {env_id!r}: {err}") from None
     if not isinstance(getattr(env, "model", None), mujoco.MjModel):
         raise InvalidParameterError(f"--env {env_id!r} is not a MuJoCo env (no env.model)")
     return env

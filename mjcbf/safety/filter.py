@@ -296,12 +296,7 @@ class CBFFilter:
             if prediction is not None
             else ContinuousCondition(self.alpha, self._rows)
         )
-        # û first, exactly: always with force limits (its clamped forces pass unchanged); sampled,
-        # after an answer that was û (one simulated period instead of nu + 1 or 2(nu + 1), which
-        # the shield's period check then reuses; while the filter acts, the QP comes first)
-        self._nominal_first = self.box.moves
-        self._sampled_nominal = prediction is not None
-        self._was_nominal = True  # the last answer was û (clipped to the box)
+        self._was_nominal = True  # the last answer was û (clipped to the box): see _filter
         # γ of a linear α(h̃) = γ h̃ for the compiled paths (continuous rows, solver "auto"):
         # one row solved in the kernel, or several rows from the kernel; None: the general path
         compiled = (
@@ -497,8 +492,10 @@ class CBFFilter:
             self._check_timestep()
         lo, hi = self._box_at(data)
         known: tuple[Array, Array] | None = None  # (h̃, V) at the state, once computed
-        if self._nominal_first or (self._sampled_nominal and self._was_nominal):
-            # û passes unchanged when its own (clamped) forces are safe
+        # û first, exactly: always with force limits (its clamped forces pass unchanged); sampled,
+        # after an answer that was û (one simulated period instead of nu + 1 or 2(nu + 1), which
+        # the shield's period check then reuses; while the filter acts, the QP comes first)
+        if self.box.moves or (self.condition.relinearizes and self._was_nominal):
             passes, known = self._nominal_passes(data, u_hat, lo, hi)
             if passes:
                 u = self._clip(u_hat, *self._static_box())

@@ -106,7 +106,7 @@ class OnePeriodPrediction:
         self._spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)  # everything mj_step reads
         size = mujoco.mj_stateSize(model, self._spec)
         self._state = np.zeros(size)
-        # the last simulated period: its start, ctrl, end state and min over its steps of V
+        # the last predicted period: its start, ctrl, end state and min over its steps of V
         self._last_start, self._last_end = np.full(size, np.nan), np.zeros(size)
         self._last_u, self._last_min_V = np.full(model.nu, np.nan), -np.inf
         lo, self._hi = ctrlrange_clamp(model)  # MuJoCo clamps ctrl here
@@ -117,7 +117,6 @@ class OnePeriodPrediction:
         """(h̃ at the period's end (m,), V after each physics step (N·m,)) from the state saved
         by ``linearize``, with ctrl u held."""
         m, s, clearance = self.model, self._scratch, self.clearance
-        self._last_start[:] = np.nan  # no record while this period is being simulated
         mujoco.mj_setState(m, s, self._state, self._spec)
         s.ctrl[:] = u
         clear_instabilities(s)
@@ -133,14 +132,10 @@ class OnePeriodPrediction:
             clearance.headways(s, self.tau_d, h, out, j == last)
         if instabilities(s):  # MuJoCo reset the unstable scratch data: fail closed
             h[:], V[:] = -np.inf, -np.inf
-        self._last_u[:] = u
-        mujoco.mj_getState(m, s, self._last_end, self._spec)
-        self._last_min_V = float(V.min()) if V.size else np.inf
-        self._last_start[:] = self._state  # last: the record is whole
         return h, V
 
     def simulated(self, start: Array, u: Array, end: Array) -> float | None:
-        """If the last simulated period began at the integration state ``start`` with ctrl ``u``:
+        """If the last ``predict`` began at the integration state ``start`` with ctrl ``u``:
         its end state x_{k+N}(u), copied into ``end``, and min over its physics steps of V [m]
         (−inf when MuJoCo found it unstable). None otherwise. The shield's period check reuses
         the period that the nominal check has just simulated (the same ``mj_step`` calls)."""
@@ -153,7 +148,14 @@ class OnePeriodPrediction:
         """(h̃ at the period's end, V after each physics step) with ctrl u held, from the state of
         ``data`` (not changed): one simulated period."""
         mujoco.mj_getState(self.model, data, self._state, self._spec)
-        return self._simulate(u)
+        h, V = self._simulate(u)
+        # the record that ``simulated`` reads: the start state written last, so it is whole
+        self._last_start[:] = np.nan
+        self._last_u[:] = u
+        mujoco.mj_getState(self.model, self._scratch, self._last_end, self._spec)
+        self._last_min_V = float(V.min())
+        self._last_start[:] = self._state
+        return h, V
 
     def linearize(self, data: mujoco.MjData, u_ref: Array, hi: Array | None = None) -> Prediction:
         """The prediction at ``u_ref`` and its one-sided finite-difference derivative in u (a

@@ -279,16 +279,15 @@ class BrakingShield:
             else:
                 lo_w = mid
         if hi_w == 1.0:  # on the plan: one period further into its hold
-            if not self._period(u_b):  # never from a certified x_k, unless mj_step is not
-                self.forget()  # deterministic: say so and brake
-                return ShieldResult(u=u_b, weight=1.0, certified=False)
-            return self._accept(u_b, 1.0, phase=(self._phase + 1) % self.hold_periods)
-        chosen = u + hi_w * (u_b - u)
-        # again, to leave x_{k+1}(chosen) in _next (the last check may have been another λ)
-        if not self._period(chosen):  # passed in the bisection: only if mj_step is not
-            self.forget()  # deterministic; say so and brake
+            chosen, phase = u_b, (self._phase + 1) % self.hold_periods
+        else:
+            chosen, phase = u + hi_w * (u_b - u), 0
+        # its period again, into _next (the last check may have been another λ); it fails only
+        # if mj_step is not deterministic: then say so and brake
+        if not self._period(chosen):
+            self.forget()
             return ShieldResult(u=u_b, weight=1.0, certified=False)
-        return self._accept(chosen, hi_w, phase=0)
+        return self._accept(chosen, hi_w, phase=phase)
 
     def forget(self) -> None:
         """Forget the braking plan (a new episode: the start is certified anew)."""
