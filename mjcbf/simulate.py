@@ -17,8 +17,9 @@ from tqdm import tqdm
 
 from mjcbf.envs.scenarios import Scenario, get_scenario
 from mjcbf.envs.two_link_arm import TwoLinkArmEnv
+from mjcbf.episode import simulate_episode
 from mjcbf.errors import InvalidParameterError, UnknownNameError, UnsupportedModelError
-from mjcbf.policies import Policy, action_box, adversarial_policy, random_policy
+from mjcbf.policies import Policy, adversarial_policy, random_policy
 from mjcbf.safety.barriers import Sphere
 from mjcbf.safety.controllers import PDController
 from mjcbf.safety.filter import CBFFilter
@@ -391,7 +392,7 @@ def run_env(config: EnvConfig, progress: bool = True) -> EnvRun:
 
 def _run_env(config: EnvConfig, env: Any, progress: bool) -> EnvRun:
     """``run_env`` on the env made for it."""
-    model, data = env.model, env.data
+    model = env.model
     obstacles = [Geom(name) for name in config.obstacles]
     robot = None if config.robot is None else Subtree(config.robot)
     where: dict[str, Any] = {"point": config.point, "robot": robot}
@@ -410,52 +411,47 @@ def _run_env(config: EnvConfig, env: Any, progress: bool) -> EnvRun:
     n_ctrl = control_steps(duration, dt * n_sub, config.env_id)
     n = n_ctrl * n_sub
     policy = make_policy(config, env, robot_geoms, n_ctrl)
-    rec: dict[str, Array] = {
-        "t": (np.arange(n, dtype=np.float64) + 1.0) * dt,
+    state: dict[str, Array] = {  # of every physics step, recorded by after_physics_step
         "qpos": np.zeros((n, model.nq)),
         "qvel": np.zeros((n, model.nv)),
         "mocap_pos": np.zeros((n, model.nmocap, 3)),
         "mocap_quat": np.zeros((n, model.nmocap, 4)),
-        "u_nominal": np.zeros((n, model.nu)),
-        "u": np.zeros((n, model.nu)),
         "h": np.zeros(n),
-        "V": np.zeros(n),
-        "active": np.zeros(n, dtype=bool),
         "fromto": np.full((n, 6), np.nan),
     }
     clearance = meter.clearance
     h_all, V_all = np.zeros(clearance.size), np.zeros(clearance.size)
-    lo, hi = action_box(env)
-    infeasible = shielded = 0
-    filter_times = []
+
+    def record(row: int, d: mujoco.MjData) -> None:
+        mujoco.mj_forward(model, d)
+        clearance.headways(d, meter.tau_d, h_all, V_all, True)
+        state["h"][row] = float(np.min(h_all))
+        state["fromto"][row] = clearance.segment(d, int(np.argmin(V_all)))
+        state["qpos"][row], state["qvel"][row] = d.qpos, d.qvel
+        state["mocap_pos"][row], state["mocap_quat"][row] = d.mocap_pos, d.mocap_quat
+
     label = f"{config.env_id} {'filtered' if config.filtered else 'unfiltered'}"
     start = time.perf_counter()
-    for k in tqdm(range(n_ctrl), desc=label, unit="step", disable=not progress, mininterval=0.5):
-        mujoco.mj_forward(model, data)
-        u_nominal = np.asarray(policy(k, data), dtype=np.float64)
-        if wrapper is not None:
-            tic = time.perf_counter()
-            u = wrapper.filter_action(u_nominal)
-            filter_times.append(time.perf_counter() - tic)
-            result = wrapper.last_result
-            assert result is not None
-            active = bool(result.active)
-            infeasible += not result.feasible
-            shielded += result.shield is not None and result.shield.weight > 0.0
-        else:
-            u, active = np.clip(u_nominal, lo, hi), False
-        data.ctrl[:] = u
-        for row in range(k * n_sub, (k + 1) * n_sub):
-            mujoco.mj_step(model, data)
-            rec["V"][row] = monitor.distance(data)  # mj_kinematics: xpos of the new state
-            mujoco.mj_forward(model, data)
-            clearance.headways(data, meter.tau_d, h_all, V_all, True)
-            rec["h"][row] = float(np.min(h_all))
-            rec["fromto"][row] = clearance.segment(data, int(np.argmin(V_all)))
-            rec["qpos"][row], rec["qvel"][row] = data.qpos, data.qvel
-            rec["mocap_pos"][row], rec["mocap_quat"][row] = data.mocap_pos, data.mocap_quat
-            rec["u_nominal"][row], rec["u"][row], rec["active"][row] = u_nominal, u, active
+    run = simulate_episode(
+        env,
+        policy,
+        monitor.distance,  # V: mj_kinematics, the xpos of the new state
+        n_ctrl,
+        wrapper,
+        clip=True,
+        after_physics_step=record,
+        progress=label if progress else None,
+    )
     wall = time.perf_counter() - start
+    rows: dict[str, Array] = {
+        **state,
+        "t": (np.arange(n, dtype=np.float64) + 1.0) * dt,
+        "V": run.measured,
+        "u_nominal": np.repeat(run.u_nominal, n_sub, axis=0),  # held over the control period
+        "u": np.repeat(run.u, n_sub, axis=0),
+        "active": np.repeat(run.active, n_sub),
+    }
+    rec = {key: rows[key] for key in ENV_TRAJECTORY_KEYS}
     correction = np.linalg.norm(rec["u"] - rec["u_nominal"], axis=1)
     summary = {
         "env": config.env_id,
@@ -478,13 +474,13 @@ def _run_env(config: EnvConfig, env: Any, progress: bool) -> EnvRun:
         "min_h": float(rec["h"].min()),
         "violation_steps": int(np.count_nonzero(rec["V"] < 0.0)),
         "filter_active_steps": int(np.count_nonzero(rec["active"])),
-        "infeasible_steps": int(infeasible),
-        "shielded_steps": int(shielded) if config.filtered else None,
+        "infeasible_steps": run.tally.infeasible,
+        "shielded_steps": run.tally.shielded if config.filtered else None,
         "max_correction": float(correction.max()),
         "final_qpos": rec["qpos"][-1].tolist(),
         "final_V": float(rec["V"][-1]),
         "wall_time_s": wall,
-        "filter_median_us": float(np.median(filter_times) * 1e6) if filter_times else None,
+        "filter_median_us": float(np.median(run.filter_ns)) / 1e3 if wrapper is not None else None,
     }
     return EnvRun(config, rec, summary, dt, env)
 

@@ -39,7 +39,8 @@ from numpy.typing import NDArray
 
 from mjcbf.bench.episodes import OBSTACLE_DISTANCE, OBSTACLE_RADIUS
 from mjcbf.bench.machine import finish, machine_info
-from mjcbf.bench.report import FilterTally, fmt, table
+from mjcbf.bench.report import fmt, percentile_us, table
+from mjcbf.episode import simulate_episode
 from mjcbf.safety.barriers import Sphere
 from mjcbf.safety.monitor import SafetyMonitor
 from mjcbf.safety.wrapper import SafeActionWrapper
@@ -229,28 +230,15 @@ def run_episode(start: Start, filter_name: str, duration: float) -> dict[str, An
         wrapper.reset(seed=start.index)
     else:
         env.reset(seed=start.index)
-    model, data = env.model, env.data
     env.set_state(np.array(start.qpos), np.array(start.qvel))
-    monitor = SafetyMonitor(model, obstacles, point)
+    monitor = SafetyMonitor(env.model, obstacles, point)
     policy = nominal_policy(start, env, point)
-    n_sub, dt = int(env.frame_skip), float(model.opt.timestep)
+    n_sub, dt = int(env.frame_skip), float(env.model.opt.timestep)
     n_ctrl = round(duration / (dt * n_sub))
-    V = np.empty(n_ctrl * n_sub)
-    filter_ns = np.zeros(n_ctrl, dtype=np.int64)
-    tally = FilterTally()
-    clock = time.perf_counter_ns
-    for k in range(n_ctrl):
-        mujoco.mj_forward(model, data)
-        u = np.asarray(policy(k * n_sub * dt, data), dtype=np.float64)
-        if wrapper is not None:
-            tic = clock()
-            u = wrapper.filter_action(u)
-            filter_ns[k] = clock() - tic
-            tally.add(wrapper.last_result)
-        data.ctrl[:] = u
-        for j in range(k * n_sub, (k + 1) * n_sub):
-            mujoco.mj_step(model, data)
-            V[j] = monitor.distance(data)
+    run = simulate_episode(
+        env, lambda k, d: policy(k * n_sub * dt, d), monitor.distance, n_ctrl, wrapper
+    )
+    V = run.measured
     violating = V < 0.0
     return {
         "case": case.key,
@@ -261,9 +249,9 @@ def run_episode(start: Start, filter_name: str, duration: float) -> dict[str, An
         "physics_steps": int(V.size),
         "violation_steps": int(np.count_nonzero(violating)),
         "min_V_m": float(V.min()),
-        **tally.record(),
-        "filter_us_median": float(np.median(filter_ns)) / 1e3 if wrapper is not None else None,
-        "filter_us_p99": float(np.percentile(filter_ns, 99)) / 1e3 if wrapper is not None else None,
+        **run.tally.record(),
+        "filter_us_median": percentile_us(run.filter_ns, 50),
+        "filter_us_p99": percentile_us(run.filter_ns, 99),
     }
 
 

@@ -157,33 +157,6 @@ def code_info() -> dict[str, Any]:
     return info
 
 
-class FilterTally:
-    """What a filter did over an episode, one :meth:`add` per control step: the steps where it
-    acted, where it was infeasible and where the braking shield moved its answer, and the sum
-    of its corrections ‖u − û‖."""
-
-    def __init__(self) -> None:
-        self.active = self.infeasible = self.shielded = 0
-        self.correction = 0.0
-
-    def add(self, result: Any) -> None:
-        """Count one ``FilterResult``."""
-        self.active += int(result.active)
-        self.infeasible += int(not result.feasible)
-        self.shielded += int(result.shield is not None and result.shield.weight > 0.0)
-        self.correction += float(result.correction)
-
-    def record(self) -> dict[str, Any]:
-        """The episode record's keys: active_steps, shield_steps, infeasible_steps and
-        correction_sum."""
-        return {
-            "active_steps": self.active,
-            "shield_steps": self.shielded,
-            "infeasible_steps": self.infeasible,
-            "correction_sum": self.correction,
-        }
-
-
 def percentile_us(ns: NDArray[np.int64], q: float) -> float | None:
     """The q-th percentile [µs] of times in nanoseconds, or None when there are none."""
     return float(np.percentile(ns, q)) / 1e3 if ns.size else None

@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import mujoco
 import numpy as np
@@ -39,7 +39,11 @@ from tqdm import tqdm
 from mjcbf.bench.episodes import NOMINAL_TORQUE, TIME_HEADWAY, Episode, make_policy, sample_episodes
 from mjcbf.bench.machine import finish, machine_info
 from mjcbf.bench.options import add_output_options, nonnegative_int, output_folder
+from mjcbf.episode import simulate_episode
 from mjcbf.errors import InvalidParameterError, MjcbfError
+
+if TYPE_CHECKING:
+    from mjcbf.safety.filter import FilterResult
 
 Array = NDArray[np.float64]
 
@@ -131,8 +135,8 @@ class Trace(NamedTuple):
         correction: ‖u − û‖ per control step [ctrl units]. Shape (n_control,).
         h: The filter's min over obstacles of h̃ = V + τ_d V̇ (Eq. 8) at each sample [m]
             (NaN without a filter). Shape (n_control,).
-        filter_ns: Wall time of each ``SafeActionWrapper.action`` call [ns] (0 without a
-            filter). Shape (n_control,).
+        filter_ns: Wall time of each ``SafeActionWrapper.filter_action`` call [ns].
+            Shape (n_control,), (0,) without a filter.
         cpu_s: CPU time of the whole run [s].
     """
 
@@ -152,12 +156,13 @@ class Trace(NamedTuple):
 def simulate(episode: Episode, config: Configuration) -> Trace:
     """Simulate ``episode`` under ``config``.
 
-    Per control period: ``mj_forward``; the nominal torque τ̂ (``make_policy``) as ctrl
-    û = τ̂ / gear; the filtered ctrl u = ``SafeActionWrapper.action(û)`` (timed; it clips û to the
-    action space, runs its own ``mj_forward`` and filters); then ``data.ctrl = u`` and
-    ``period_ms`` single ``mj_step`` calls, each followed by ``mj_kinematics`` and a read of the
-    tip's position. This is the physics of ``SafeActionWrapper.step`` (tested), which reports only
-    the worst V of each period. A filter that raises counts as a failure; û clipped is applied.
+    Per control period (``mjcbf.episode.simulate_episode``): ``mj_forward``; the nominal torque
+    τ̂ (``make_policy``) as ctrl û = τ̂ / gear; the filtered ctrl u =
+    ``SafeActionWrapper.filter_action(û)`` (timed; it clips û to the action space, runs its own
+    ``mj_forward`` and filters); then ``data.ctrl = u`` and ``period_ms`` single ``mj_step``
+    calls, each followed by ``mj_kinematics`` and a read of the tip's position. This is the
+    physics of ``SafeActionWrapper.step`` (tested), which reports only the worst V of each
+    period. A filter that raises counts as a failure; û clipped is applied.
     """
     from mjcbf.envs.two_link_arm import TwoLinkArmEnv
     from mjcbf.safety.wrapper import SafeActionWrapper
@@ -182,57 +187,44 @@ def simulate(episode: Episode, config: Configuration) -> Trace:
     model, data = env.model, env.data
     env.set_state(np.array(episode.q0), np.array(episode.qd0))
     policy = make_policy(episode, model)
-    site = model.site("end_effector").id
+    site, xpos = model.site("end_effector").id, data.site_xpos
     n_sub, dt = config.period_ms, float(model.opt.timestep)
     n_ctrl = round(episode.duration / (dt * n_sub))
-    tip = np.empty((n_ctrl * n_sub, 2))
-    qpos = np.empty((n_ctrl, model.nq))
-    u_nom, u_out = np.empty((n_ctrl, model.nu)), np.empty((n_ctrl, model.nu))
-    active, failed = np.zeros(n_ctrl, dtype=bool), np.zeros(n_ctrl, dtype=bool)
-    feasible = np.ones(n_ctrl, dtype=bool)
-    correction, filter_ns = np.zeros(n_ctrl), np.zeros(n_ctrl, dtype=np.int64)
-    h = np.full(n_ctrl, np.nan)
-    clock, step, kinematics = time.perf_counter_ns, mujoco.mj_step, mujoco.mj_kinematics
-    xpos = data.site_xpos
-    for k in range(n_ctrl):
-        mujoco.mj_forward(model, data)
-        un = policy(k * n_sub * dt, data) / gear
-        u_nom[k] = un
-        if wrapper is not None:
-            tic = clock()
-            try:
-                u = wrapper.action(un)
-                result = wrapper.last_result
-            except MjcbfError:
-                u, result = None, None
-            filter_ns[k] = clock() - tic
-            if u is None or result is None or not np.all(np.isfinite(u)):
-                failed[k], feasible[k] = True, False
-                u = np.clip(un, -1.0, 1.0)
-            else:
-                active[k], feasible[k] = result.active, result.feasible
-                correction[k], h[k] = result.correction, result.h
+    feasible, failed = np.ones(n_ctrl, dtype=bool), np.zeros(n_ctrl, dtype=bool)
+    correction, h = np.zeros(n_ctrl), np.full(n_ctrl, np.nan)
+
+    def tip_and_qpos(d: mujoco.MjData) -> Array:
+        mujoco.mj_kinematics(model, d)
+        return np.concatenate((xpos[site, :2], d.qpos))
+
+    def record(k: int, result: FilterResult | None) -> None:
+        if result is None:
+            failed[k], feasible[k] = True, False
         else:
-            u = un
-        data.ctrl[:] = u
-        u_out[k] = data.ctrl
-        for j in range(k * n_sub, (k + 1) * n_sub):
-            step(model, data)
-            kinematics(model, data)
-            tip[j] = xpos[site, :2]
-        qpos[k] = data.qpos
+            feasible[k], correction[k], h[k] = result.feasible, result.correction, result.h
+
+    run = simulate_episode(
+        env,
+        lambda k, d: policy(k * n_sub * dt, d) / gear,
+        tip_and_qpos,
+        n_ctrl,
+        wrapper,
+        failures=True,
+        after_filter=record,
+    )
+    tip = run.measured[:, :2]
     V = np.min([np.hypot(*(tip - c).T) - r for c, r in episode.obstacles], axis=0)
     return Trace(
         V=V,
-        u_nominal=u_nom,
-        u=u_out,
-        qpos=qpos,
-        active=active,
+        u_nominal=run.u_nominal,
+        u=run.u,
+        qpos=run.measured[n_sub - 1 :: n_sub, 2:],
+        active=run.active,
         feasible=feasible,
         failed=failed,
         correction=correction,
         h=h,
-        filter_ns=filter_ns,
+        filter_ns=run.filter_ns,
         cpu_s=time.process_time() - cpu,
     )
 

@@ -57,7 +57,8 @@ from numpy.typing import NDArray
 
 from mjcbf.bench import files
 from mjcbf.bench.machine import finish, machine_info
-from mjcbf.bench.report import FilterTally, fmt, percentile_us, table
+from mjcbf.bench.report import fmt, percentile_us, table
+from mjcbf.episode import simulate_episode
 from mjcbf.errors import InvalidParameterError, MjcbfError
 from mjcbf.policies import HOLD, Policy, action_box, adversarial_policy, random_policy
 from mjcbf.safety.geometry import Geom, Subtree, resolve_robot, self_collision_pairs
@@ -184,24 +185,8 @@ def simulate(
     n_ctrl: int,
 ) -> tuple[dict[str, Any], NDArray[np.int64]]:
     """One run from the env's current state; the summary and the filter's times [ns]."""
-    model, data = env.model, env.data
-    n_sub = int(env.frame_skip)
-    V = np.empty((n_ctrl * n_sub, 3))
-    filter_ns = np.zeros(n_ctrl if wrapper is not None else 0, dtype=np.int64)
-    tally = FilterTally()
-    clock, step, measure = time.perf_counter_ns, mujoco.mj_step, truth.measure
-    for k in range(n_ctrl):
-        mujoco.mj_forward(model, data)
-        u = np.asarray(policy(k, data), dtype=np.float64)
-        if wrapper is not None:
-            tic = clock()
-            u = wrapper.filter_action(u)
-            filter_ns[k] = clock() - tic
-            tally.add(wrapper.last_result)
-        data.ctrl[:] = u
-        for j in range(k * n_sub, (k + 1) * n_sub):
-            step(model, data)
-            V[j] = measure(data)
+    run = simulate_episode(env, policy, truth.measure, n_ctrl, wrapper)
+    V = run.measured
     v_obs, v_self, v_limit = V.T
     record: dict[str, Any] = {
         "control_steps": n_ctrl,
@@ -217,11 +202,11 @@ def simulate(
         if not truth.joint_limits
         else int(np.count_nonzero(v_limit < 0.0)),
         "limit_min_distance": None if not truth.joint_limits else float(v_limit.min()),
-        **{k: (v if wrapper is not None else None) for k, v in tally.record().items()},
-        "filter_us_median": percentile_us(filter_ns, 50),
-        "filter_us_p99": percentile_us(filter_ns, 99),
+        **{k: (v if wrapper is not None else None) for k, v in run.tally.record().items()},
+        "filter_us_median": percentile_us(run.filter_ns, 50),
+        "filter_us_p99": percentile_us(run.filter_ns, 99),
     }
-    return record, filter_ns
+    return record, run.filter_ns
 
 
 def env_step_ns(setup: Setup, seed: int, rng: np.random.Generator) -> NDArray[np.int64]:
