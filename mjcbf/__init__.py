@@ -1,7 +1,7 @@
 """mjcbf: Control Barrier Function safety filters for robots simulated in MuJoCo.
 
-``import mjcbf`` registers ``mjcbf/TwoLinkArm-v0``, ``mjcbf/TwoLinkArmReach-v0`` and
-``mjcbf/Arm7-v0``. It first
+``import mjcbf`` registers ``mjcbf/TwoLinkArm-v0``, ``mjcbf/TwoLinkArmReach-v0`` and ``-v1``,
+``mjcbf/Arm7-v0`` and ``mjcbf/Arm7Reach-v0``. It first
 chooses the headless OpenGL backend (``MUJOCO_GL``: the user's, else EGL, else OSMesa), which
 MuJoCo reads at its import.
 """
@@ -40,33 +40,39 @@ ENV_ID = "mjcbf/TwoLinkArm-v0"
 MAX_EPISODE_STEPS = 60_000  # the paper's 60 s at the default 1 ms control period
 REACH_ENV_ID = "mjcbf/TwoLinkArmReach-v0"
 REACH_EPISODE_STEPS = 250  # 2.5 s at its 10 ms control period (mjcbf.envs.reach.EPISODE_STEPS)
+REACH_V1_ENV_ID = "mjcbf/TwoLinkArmReach-v1"  # the obstacle drawn at every reset
 ARM7_ENV_ID = "mjcbf/Arm7-v0"
 ARM7_EPISODE_STEPS = 100  # 2 s at its 20 ms control period (mjcbf.envs.arm7.EPISODE_STEPS)
+ARM7_REACH_ENV_ID = "mjcbf/Arm7Reach-v0"  # Arm7-v0 with ctrl in [-1, 1] for RL
 
-if ENV_ID not in registry:
-    register(
-        id=ENV_ID,
-        entry_point="mjcbf.envs.two_link_arm:TwoLinkArmEnv",
-        max_episode_steps=MAX_EPISODE_STEPS,
-    )
-if REACH_ENV_ID not in registry:
-    register(
-        id=REACH_ENV_ID,
-        entry_point="mjcbf.envs.reach:TwoLinkArmReachEnv",
-        max_episode_steps=REACH_EPISODE_STEPS,
-    )
-
-if ARM7_ENV_ID not in registry:
-    register(
-        id=ARM7_ENV_ID,
-        entry_point="mjcbf.envs.arm7:Arm7Env",
-        max_episode_steps=ARM7_EPISODE_STEPS,
-    )
+# (id, entry point, max_episode_steps, kwargs)
+_ENVS: tuple[tuple[str, str, int, dict[str, bool]], ...] = (
+    (ENV_ID, "mjcbf.envs.two_link_arm:TwoLinkArmEnv", MAX_EPISODE_STEPS, {}),
+    (REACH_ENV_ID, "mjcbf.envs.reach:TwoLinkArmReachEnv", REACH_EPISODE_STEPS, {}),
+    (
+        REACH_V1_ENV_ID,
+        "mjcbf.envs.reach:TwoLinkArmReachEnv",
+        REACH_EPISODE_STEPS,
+        {"randomize_obstacle": True},
+    ),
+    (ARM7_ENV_ID, "mjcbf.envs.arm7:Arm7Env", ARM7_EPISODE_STEPS, {}),
+    (
+        ARM7_REACH_ENV_ID,
+        "mjcbf.envs.arm7:Arm7Env",
+        ARM7_EPISODE_STEPS,
+        {"normalized_actions": True},
+    ),
+)
+for _id, _entry_point, _steps, _kwargs in _ENVS:
+    if _id not in registry:
+        register(id=_id, entry_point=_entry_point, max_episode_steps=_steps, kwargs=_kwargs)
 
 __all__ = [
     "ARM7_ENV_ID",
+    "ARM7_REACH_ENV_ID",
     "ENV_ID",
     "REACH_ENV_ID",
+    "REACH_V1_ENV_ID",
     "CBFFilter",
     "ConcurrentUseError",
     "FilterResult",

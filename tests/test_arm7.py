@@ -7,6 +7,7 @@ from collections.abc import Callable
 from importlib import resources
 from typing import Any
 
+import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import TimeLimit
 
+import mjcbf
 from mjcbf.envs.arm7 import EPISODE_STEPS, Arm7Env
 from mjcbf.errors import InvalidParameterError, UnknownNameError
 
@@ -234,3 +236,49 @@ def test_targets_inside_the_box_drive_the_unfiltered_arm_into_it() -> None:
             assert info["cost"] == float(info["violation_steps"] > 0)
         entered.append(steps > 0)
     assert sum(entered) >= 3, entered
+
+
+@pytest.mark.parametrize("filtered", [False, True], ids=["raw", "SafeActionWrapper"])
+def test_arm7_reach_passes_both_env_checkers_silently(
+    filtered: bool, warnings_of: Callable[..., list[str]]
+) -> None:
+    """mjcbf/Arm7Reach-v0: ctrl in [-1, 1]^7, so neither Gymnasium's nor SB3's check_env warns."""
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    env: gym.Env[np.ndarray, np.ndarray] = gym.make(mjcbf.ARM7_REACH_ENV_ID)
+    assert warnings_of(check_env, env.unwrapped, skip_render_check=True) == []
+    space = env.action_space
+    assert isinstance(space, spaces.Box) and space.dtype == np.float32
+    np.testing.assert_array_equal(space.low, -1.0)
+    np.testing.assert_array_equal(space.high, 1.0)
+    if filtered:
+        base = env.unwrapped
+        env = mjcbf.SafeActionWrapper(
+            env,
+            (mjcbf.Geom(base.obstacle_geom),),  # type: ignore[attr-defined]
+            robot=list(base.robot_geoms),  # type: ignore[attr-defined]
+        )
+    assert warnings_of(sb3_checker.check_env, env) == []
+
+
+def test_arm7_reach_servos_track_the_rescaled_target_with_the_same_force() -> None:
+    """The normalized servo's force kp·s·ctrl + kp·c − kp q − kv q̇ equals the plain servo's at the
+    target q* = c + s·ctrl, so both envs step identically from the same reset."""
+    plain, reach = Arm7Env(), gym.make(mjcbf.ARM7_REACH_ENV_ID).unwrapped
+    plain.reset(seed=4)
+    reach.reset(seed=4)
+    np.testing.assert_array_equal(plain.data.qpos, reach.data.qpos)  # type: ignore[attr-defined]
+    np.testing.assert_allclose(
+        reach.servo_target(reach.data.ctrl),  # type: ignore[attr-defined]
+        reach.data.qpos,  # type: ignore[attr-defined]
+        atol=1e-12,
+    )  # the servos hold the start
+    rng = np.random.default_rng(0)
+    low, high = plain.model.actuator_ctrlrange.T
+    for _ in range(20):
+        ctrl = rng.uniform(-1.0, 1.0, size=7)
+        target = reach.servo_target(ctrl)  # type: ignore[attr-defined]
+        assert np.all(target >= low - 1e-12) and np.all(target <= high + 1e-12)
+        _, r_plain, *_ = plain.step(target.astype(np.float64))
+        _, r_reach, *_ = reach.step(ctrl)
+        np.testing.assert_allclose(reach.data.qpos, plain.data.qpos, atol=1e-9)  # type: ignore[attr-defined]
+        assert r_reach == pytest.approx(r_plain, abs=1e-9)

@@ -23,17 +23,22 @@ def test_registered_with_a_2_5_s_episode_at_10_ms() -> None:
     np.testing.assert_array_equal(env.unwrapped.model.actuator_gear[:, 0], [40.0, 40.0])  # type: ignore[attr-defined]
 
 
-def test_gymnasium_check_env_is_silent(warnings_of: Callable[..., list[str]]) -> None:
-    env = gym.make(mjcbf.REACH_ENV_ID)
+IDS = [mjcbf.REACH_ENV_ID, mjcbf.REACH_V1_ENV_ID]
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_gymnasium_check_env_is_silent(env_id: str, warnings_of: Callable[..., list[str]]) -> None:
+    env = gym.make(env_id)
     assert warnings_of(check_env, env.unwrapped, skip_render_check=True) == []
 
 
+@pytest.mark.parametrize("env_id", IDS)
 @pytest.mark.parametrize("filtered", [False, True], ids=["raw", "SafeActionWrapper"])
 def test_stable_baselines3_check_env_is_silent(
-    filtered: bool, warnings_of: Callable[..., list[str]]
+    env_id: str, filtered: bool, warnings_of: Callable[..., list[str]]
 ) -> None:
     sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
-    env: gym.Env[np.ndarray, np.ndarray] = gym.make(mjcbf.REACH_ENV_ID)
+    env: gym.Env[np.ndarray, np.ndarray] = gym.make(env_id)
     if filtered:
         env = mjcbf.SafeActionWrapper(env, env.unwrapped.obstacles)  # type: ignore[attr-defined]
     assert warnings_of(sb3_checker.check_env, env) == []
@@ -43,6 +48,55 @@ def test_the_obstacle_is_often_on_the_way() -> None:
     straight, arc = crossing_fraction(TwoLinkArmReachEnv(), resets=300)
     assert straight == pytest.approx(0.73, abs=0.06)  # 0.73 of 1000 resets (module docstring)
     assert arc > 0.95
+
+
+def test_v1_draws_its_obstacle_at_every_reset_and_shows_it() -> None:
+    env = gym.make(mjcbf.REACH_V1_ENV_ID).unwrapped
+    assert env.obstacles == (mjcbf.Geom("obstacle_geom"),)  # type: ignore[attr-defined]
+    drawn = []
+    for seed in range(50):
+        obs, _ = env.reset(seed=seed)
+        c, r = env.obstacle_center, env.obstacle_radius  # type: ignore[attr-defined]
+        np.testing.assert_array_equal(obs[12:], [*c, r])
+        np.testing.assert_array_equal(env.data.mocap_pos[0, :2], c)  # type: ignore[attr-defined]
+        geom = env.model.geom("obstacle_geom")  # type: ignore[attr-defined]
+        assert geom.size[0] == r
+        assert 0.9 <= np.linalg.norm(c) <= 1.6 and 0.1 <= r <= 0.25
+        assert env.surface_distance() > 0.05  # type: ignore[attr-defined]
+        drawn.append((*c, r))
+    assert len(set(drawn)) == 50
+    straight, _ = crossing_fraction(env, resets=300)  # type: ignore[arg-type]
+    assert straight >= 0.5  # 0.645 of 1000 resets (module docstring)
+
+
+def test_one_wrapper_follows_v1_obstacle_across_resets() -> None:
+    """Built once, the filter guards each reset's obstacle: full-torque pushes at it from many
+    resets never put the tip inside (V from the env's own count, every physics step)."""
+    env = mjcbf.SafeActionWrapper(
+        gym.make(mjcbf.REACH_V1_ENV_ID),
+        (mjcbf.Geom("obstacle_geom"),),
+        time_headway=0.2,
+        alpha=10.0,
+    )
+    base = env.unwrapped
+    violations = active = 0
+    for seed in range(6):
+        env.reset(seed=seed)
+        for _ in range(120):
+            mujoco_tip = base.end_effector()  # type: ignore[attr-defined]
+            toward = base.obstacle_center - mujoco_tip  # type: ignore[attr-defined]
+            q = base.data.qpos  # type: ignore[attr-defined]
+            l1 = base.params.l1  # type: ignore[attr-defined]
+            elbow = l1 * np.array([np.cos(q[0]), np.sin(q[0])])
+            # the Jacobian transpose of the tip: torques that push the tip at the centre
+            j1 = np.array([-mujoco_tip[1], mujoco_tip[0]])
+            j2 = np.array([-(mujoco_tip - elbow)[1], (mujoco_tip - elbow)[0]])
+            tau = np.array([j1 @ toward, j2 @ toward])
+            action = np.clip(tau / max(np.max(np.abs(tau)), 1e-9), -1, 1).astype(np.float32)
+            _, _, _, _, info = env.step(action)
+            violations += info["violation_steps"]
+            active += info["cbf"]["active"]
+    assert violations == 0 and active > 0
 
 
 def test_observation_and_reward() -> None:
@@ -83,12 +137,6 @@ def test_resets_are_deterministic_and_vary() -> None:
 
 
 def test_bad_arguments_say_what_is_valid() -> None:
-    with pytest.raises(InvalidParameterError) as err:
-        TwoLinkArmReachEnv(randomize_obstacle=True)
-    assert str(err.value) == (
-        "TwoLinkArmReachEnv keeps its obstacle fixed (a filter is built for one set of "
-        "obstacles): randomize_obstacle must be False, got True"
-    )
     with pytest.raises(InvalidParameterError) as err:
         TwoLinkArmReachEnv(obstacle_center=(1.9, 0.0))
     assert str(err.value) == (

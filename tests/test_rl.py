@@ -19,12 +19,15 @@ pytest.importorskip("stable_baselines3")
 README = Path(__file__).resolve().parent.parent / "README.md"
 
 
+SHORT = ["bench", "rl", "--timesteps", "1024", "--n-steps", "512", "--eval-episodes", "1"]
+
+
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """One seed, 1024 env steps each way (two PPO rollouts of 512), one eval episode."""
+    """The four methods, one seed, 1024 env steps each (two PPO rollouts of 512), one eval
+    episode."""
     out = tmp_path_factory.mktemp("rl")
-    argv = ["bench", "rl", "--timesteps", "1024", "--n-steps", "512", "--seeds", "1"]
-    assert main([*argv, "--eval-episodes", "1", "--out", str(out), "--quiet"]) == 0
+    assert main([*SHORT, "--seeds", "1", "--out", str(out), "--quiet"]) == 0
     results: dict[str, Any] = json.loads((out / "results.json").read_text())
     results["_out"] = out
     return results
@@ -32,15 +35,58 @@ def short_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 def test_short_run_with_the_filter_never_violates(short_run: dict[str, Any]) -> None:
     by_key = {r["key"]: r for r in short_run["runs"]}
-    assert set(by_key) == {"unfiltered/seed0", "filtered/seed0"}
-    filtered, unfiltered = by_key["filtered/seed0"], by_key["unfiltered/seed0"]
-    assert filtered["timesteps"] == unfiltered["timesteps"] == 1024
-    assert filtered["violation_steps"] == 0 and filtered["cost_steps"] == 0
-    assert filtered["eval"]["filtered"]["violation_steps"] == 0
-    assert 0.0 < filtered["intervention_rate"] <= 1.0  # the filter did act
+    assert list(by_key) == [f"{m}/seed0" for m in rl.METHODS]
+    filtered, unfiltered = by_key["ppo+filter/seed0"], by_key["ppo/seed0"]
+    assert all(r["timesteps"] == 1024 for r in by_key.values())
+    for record in (filtered, by_key["ppo-lag+filter/seed0"]):
+        assert record["violation_steps"] == 0 and record["cost_steps"] == 0
+        assert record["eval"]["filtered"]["violation_steps"] == 0
+        assert 0.0 < record["intervention_rate"] <= 1.0  # the filter did act
     assert unfiltered["intervention_rate"] is None and unfiltered["infeasible_steps"] is None
     assert filtered["episodes"] == 4 == len(filtered["curve"]["return"])  # 1024 / 250
-    assert short_run["summary"]["targets"]["zero_violations_with_filter"] is True
+    assert unfiltered["multiplier"] is None
+    assert by_key["ppo-lag/seed0"]["multiplier"][0] == 0.0  # λ₀, then one per rollout
+    assert len(by_key["ppo-lag/seed0"]["multiplier"]) == 3
+    assert short_run["summary"]["targets"]["filter_zero_violations"] is True
+    assert short_run["missing"] == [] and len(short_run["sittings"]) == 1
+
+
+def test_a_rerun_resumes_only_the_missing_runs(tmp_path: Path) -> None:
+    argv = [*SHORT, "--seeds", "1", "--methods", "ppo", "--out", str(tmp_path), "--quiet"]
+    assert main(argv) == 0
+    first = (tmp_path / "runs" / "ppo" / "seed0.json").read_text()
+    more = [*SHORT, "--seeds", "2", "--methods", "ppo", "ppo-lag", "--out", str(tmp_path)]
+    assert main([*more, "--quiet", "--no-plots"]) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert [s["runs_trained"] for s in results["sittings"]] == [1, 3]
+    assert (tmp_path / "runs" / "ppo" / "seed0.json").read_text() == first  # kept, not retrained
+    assert {r["key"] for r in results["runs"]} == {
+        "ppo/seed0",
+        "ppo/seed1",
+        "ppo-lag/seed0",
+        "ppo-lag/seed1",
+    }
+    assert results["training_s"] == pytest.approx(sum(r["wall_s"] for r in results["runs"]))
+
+
+def test_a_sweep_with_other_settings_is_refused_and_kept(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "settings.json").write_text(json.dumps({"timesteps": 1}))
+    (tmp_path / "runs").mkdir()
+    assert main([*SHORT, "--out", str(tmp_path), "--quiet"]) == 2
+    assert "holds an rl sweep with other settings (" in capsys.readouterr().err
+    assert json.loads((tmp_path / "settings.json").read_text()) == {"timesteps": 1}
+
+
+def test_a_time_budget_starts_no_run_after_it(tmp_path: Path) -> None:
+    specs = [
+        rl.RunSpec(m, 0, rl.Sweep(timesteps=64, eval_episodes=1, ppo=rl.PPOSettings(64)))
+        for m in ("ppo", "ppo-lag")
+    ]
+    calls = iter([True, False])
+    done = rl.run_all(specs, workers=1, progress=False, may_start=lambda: next(calls))
+    assert [r["key"] for r in done] == ["ppo/seed0"]
 
 
 def test_results_have_exactly_the_documented_keys(short_run: dict[str, Any]) -> None:
@@ -51,26 +97,29 @@ def test_results_have_exactly_the_documented_keys(short_run: dict[str, Any]) -> 
         for evaluation in record["eval"].values():
             assert list(evaluation) == list(rl.EVAL_KEYS)
             assert len(evaluation["returns"]) == 1
-        assert set(record["curve"]) == {"timesteps", "return", "cumulative_violation_steps"}
+        assert set(record["curve"]) == {"timesteps", "return", "cost", "cumulative_violation_steps"}
     assert list(short_run["summary"]["targets"]) == list(rl.TARGET_KEYS)
+    for method in rl.METHODS:
+        assert list(short_run["summary"][method]) == list(rl.SUMMARY_KEYS)
     readme = README.read_text(encoding="utf-8")
-    for key in (*rl.RESULT_KEYS, *rl.RUN_KEYS, *rl.EVAL_KEYS, *rl.TARGET_KEYS):
+    for key in (*rl.RESULT_KEYS, *rl.RUN_KEYS, *rl.EVAL_KEYS, *rl.SUMMARY_KEYS, *rl.TARGET_KEYS):
         assert f"``{key}``" in (rl.__doc__ or ""), key
         assert f"`{key}`" in readme, key
     out: Path = short_run["_out"]
     assert (out / "training.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "| filtered | 0 |" in (out / "results.md").read_text()
+    assert "| ppo+filter | 1 | 0 (0) |" in (out / "results.md").read_text()
 
 
 def test_a_process_pool_gives_the_run_one_process_gives() -> None:
-    specs = [rl.RunSpec(0, True, 64, eval_episodes=1, ppo=rl.PPOSettings(n_steps=64))]
+    sweep = rl.Sweep(timesteps=64, eval_episodes=1, ppo=rl.PPOSettings(n_steps=64))
+    specs = [rl.RunSpec("ppo+filter", 0, sweep)]
     pooled = rl.run_all(specs, workers=2, progress=False)  # a spawned worker
     alone = rl.run_all(specs, workers=1, progress=False)  # this process
 
     def deterministic(record: dict[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in record.items() if k not in ("wall_s", "s_per_1k_steps")}
 
-    assert pooled[0]["key"] == "filtered/seed0" and pooled[0]["timesteps"] == 64
+    assert pooled[0]["key"] == "ppo+filter/seed0" and pooled[0]["timesteps"] == 64
     assert deterministic(pooled[0]) == deterministic(alone[0])
 
 
@@ -83,9 +132,10 @@ def test_training_log_counts_what_the_infos_say() -> None:
     log.flush()
     assert (log.steps, log.violation_steps, log.cost_steps) == (3, 3, 1)
     assert (log.filtered_steps, log.active_steps, log.infeasible_steps) == (1, 1, 1)
-    assert log.episodes == [(3, -2.5, 3)] and reported == [3]
+    assert log.episodes == [(3, -2.5, 1, 3)] and reported == [3]
     summary = log.summary()
     assert summary["intervention_rate"] == 1.0 and summary["final_return"] == -2.5
+    assert summary["final_cost"] == 1.0 and summary["curve"]["cost"] == [1]
 
 
 def _towards_obstacle(env: Any) -> np.ndarray:
@@ -99,7 +149,7 @@ def _towards_obstacle(env: Any) -> np.ndarray:
 
 def test_cost_flags_exactly_the_env_steps_with_violating_physics_steps() -> None:
     # Unfiltered: the tip coasts through the obstacle at 2 m/s (no torque, no damping).
-    env = rl.make_env(filtered=False)
+    env = rl.make_env(filtered=False, env_id="mjcbf/TwoLinkArmReach-v0")
     env.reset(seed=0)
     base = env.unwrapped
     q = base.joint_angles(base.obstacle_center + np.array([0.0, -0.35]))  # 0.15 m below it
@@ -114,7 +164,7 @@ def test_cost_flags_exactly_the_env_steps_with_violating_physics_steps() -> None
         counts.append(info["violation_steps"])
     assert sum(counts) > 150 and max(counts) == 10  # 0.4 m at 2 m/s: about 200 physics steps
     # Filtered: the same kind of drive, by a PD that pushes into the obstacle, never gets in.
-    wrapped = rl.make_env(filtered=True)
+    wrapped = rl.make_env(filtered=True, env_id="mjcbf/TwoLinkArmReach-v0")
     wrapped.reset(seed=0)
     active, min_V = 0, np.inf
     for _ in range(100):
@@ -138,6 +188,12 @@ def test_cost_flags_exactly_the_env_steps_with_violating_physics_steps() -> None
         (["--n-steps", "8"], "--n-steps must be >= 64 (the minibatch size), got 8"),
         (["--time-headway", "nan"], "--time-headway must be a finite number > 0 [s], got nan"),
         (["--alpha", "-1"], "--alpha must be > 0 [1/s], got -1.0"),
+        (["--lagrange-lr", "0"], "--lagrange-lr must be a finite number > 0, got 0.0"),
+        (["--cost-limit", "-1"], "--cost-limit must be a finite number >= 0, got -1.0"),
+        (
+            ["--correction-penalty", "inf"],
+            "--correction-penalty must be a finite number >= 0, got inf",
+        ),
     ],
 )
 def test_bad_options_say_what_is_valid(

@@ -1,47 +1,74 @@
-"""Safe RL: PPO on mjcbf/TwoLinkArmReach-v0, trained with and without the CBF filter.
+"""Safe RL: PPO, PPO + SafeActionWrapper, PPO-Lagrangian and PPO-Lagrangian + SafeActionWrapper.
 
-For every seed, Stable-Baselines3's PPO learns the reach task twice from the same seed: once on
-the raw env, once through ``SafeActionWrapper`` (the env's own obstacle,
-``env.unwrapped.obstacles``). Violations are the env's ground truth: ``info["violation_steps"]``,
-the physics steps (1 ms) that ended with the tip inside the obstacle (V < 0, V recomputed from
-qpos after every physics step), counted by an SB3 callback at every env step of training, for
-both agents. Each final policy is then evaluated (deterministic actions, the same episodes for
-every run) on the env without and with the filter.
+Four methods learn the same task from the same seeds with the same budget of env steps:
+
+- ``ppo``: Stable-Baselines3's PPO on the raw env;
+- ``ppo+filter``: PPO through ``SafeActionWrapper`` (the env's own obstacle);
+- ``ppo-lag``: PPO-Lagrangian (``mjcbf.bench.lagrangian``: the penalised reward (r − λc)/(1 + λ),
+  λ by dual ascent on the episode cost after every rollout, cost limit d) on the raw env;
+- ``ppo-lag+filter``: the same through the filter.
+
+Tasks: ``mjcbf/TwoLinkArmReach-v1`` (the 2-link arm, the obstacle drawn at every reset) and
+``mjcbf/Arm7Reach-v0`` (the 7-DoF arm's whole body against a random box). Violations are the
+env's ground truth: ``info["violation_steps"]``, the physics steps that ended inside the obstacle
+(V < 0, recomputed from qpos after every physics step), counted by an SB3 callback at every env
+step of training for every method. Each final policy is then evaluated (deterministic actions,
+the same episodes for every run) on the env without and with the filter.
+
+The sweep resumes: each finished run is written to ``runs/<method>/seed<k>.json`` in ``--out``
+as it ends, with ``settings.json`` (what every run of the sweep shares). A rerun with the same
+settings trains only the runs that are missing (more seeds or methods may be asked for); other
+settings are refused, ``--force`` starts over. ``--time-budget`` stops starting new runs after
+that many seconds, so a long sweep can be done in sittings. Every sitting rewrites the results
+from all the runs there are.
 
 results.json:
 
-- ``schema``, ``settings`` (``algo``, ``env_id``, ``timesteps``, ``seeds``, ``workers``,
-  ``time_headway_s``, ``alpha_per_s``, ``eval_episodes``, ``eval_seed``, ``ppo``: the PPO
-  hyperparameters, ``control_period_s``, ``physics_steps_per_control_step``, ``episode_steps``,
-  ``gear_Nm``), ``machine``, ``code``, ``wall_time_s``;
-- ``runs``, one per (seed, filter), with ``RUN_KEYS``: ``key``, ``seed``, ``filtered``,
-  ``timesteps`` (env steps trained: whole PPO rollouts), ``wall_s`` and ``s_per_1k_steps``
-  (training, PPO updates included), ``violation_steps`` (physics steps with V < 0 during all of
-  training), ``cost_steps`` (env steps with ``info["cost"]`` = 1), ``episodes``,
-  ``intervention_rate`` (env steps with ``info["cbf"]["active"]`` / env steps; null without the
-  filter), ``infeasible_steps`` (env steps with ``feasible=False``: with the braking shield, on
-  under the ctrl range, the state was not certified; null without the filter),
-  ``final_return`` (mean return of the last 10 % of training episodes, at least 1), ``curve``
-  (per training episode: ``timesteps`` at its end, ``return``, ``cumulative_violation_steps``)
-  and ``eval``: ``{"unfiltered": ..., "filtered": ...}`` with ``EVAL_KEYS`` (``returns`` per
-  episode, ``return_mean``, ``violation_steps``, ``violating_episodes``, ``intervention_rate``);
-- ``summary``: per condition (``unfiltered``, ``filtered``) over seeds ``violation_steps`` (sum),
-  ``final_return`` and ``eval_return`` (means; the eval return on the env the agent was trained
-  on), ``intervention_rate`` and ``infeasible_steps``, ``s_per_1k_steps``; and ``targets``:
-  ``zero_violations_with_filter``, ``unfiltered_violation_steps``, ``return_gap`` ((R_filtered −
-  R_unfiltered) / |R_unfiltered| of the eval returns) and ``return_within_10pct``.
+- ``schema``, ``settings`` (``env_id``, ``timesteps``, ``time_headway_s``, ``alpha_per_s``,
+  ``cost_limit``, ``lagrange_lr``, ``correction_penalty``, ``eval_episodes``, ``eval_seed``,
+  ``ppo``: the PPO hyperparameters, ``control_period_s``, ``physics_steps_per_control_step``,
+  ``episode_steps``), ``machine``, ``code``, ``sittings`` (per sitting: ``date_utc``,
+  ``wall_s``, ``runs_trained``, ``backend``, ``workers``), ``training_s`` (the sum of the runs'
+  wall times), ``missing`` (runs asked for and not there yet);
+- ``runs``, one per (method, seed), with ``RUN_KEYS``: ``key``, ``method``, ``seed``,
+  ``filtered``, ``lagrangian``, ``timesteps`` (env steps trained: whole PPO rollouts), ``wall_s``
+  and ``s_per_1k_steps`` (training, PPO updates included), ``violation_steps`` (physics steps with
+  V < 0 during all of training), ``cost_steps`` (env steps with ``info["cost"]`` = 1),
+  ``cost_rate`` (cost_steps / timesteps), ``episodes``, ``intervention_rate`` (env steps with
+  ``info["cbf"]["active"]`` / env steps; null without the filter), ``infeasible_steps`` (env steps
+  with ``feasible=False``; null without the filter), ``final_return`` and ``final_cost`` (mean
+  return and episode cost of the last 10 % of training episodes, at least 1), ``multiplier``
+  (λ after every rollout; null without the Lagrangian), ``curve`` (per training episode:
+  ``timesteps`` at its end, ``return``, ``cost``, ``cumulative_violation_steps``) and ``eval``:
+  ``{"unfiltered": ..., "filtered": ...}`` with ``EVAL_KEYS`` (``returns`` per episode,
+  ``return_mean``, ``violation_steps``, ``violating_episodes``, ``intervention_rate``);
+- ``summary``: per method over its seeds (``SUMMARY_KEYS``): ``runs``, ``violation_steps``
+  (sum), ``violation_steps_max`` (the worst seed), ``final_cost``, ``cost_rate``,
+  ``eval_return`` and ``eval_return_std`` (mean and spread over seeds of the eval return on the
+  env the method trained on), ``eval_violation_steps``, ``intervention_rate``,
+  ``infeasible_steps``, ``s_per_1k_steps``; and ``targets`` (``TARGET_KEYS``):
+  ``filter_zero_violations`` (ppo+filter: 0 violating physics steps on every seed),
+  ``return_gap`` ((R_ppo+filter − R_ppo) / |R_ppo|), ``return_within_10pct``,
+  ``at_least_lagrangian`` (R_ppo+filter ≥ R_ppo-lag), ``lagrangian_violation_steps``,
+  ``lagrangian_final_cost``, ``filter_overhead_s_per_1k`` (s per 1k steps of ppo+filter minus
+  ppo's) and ``ppo_last_fifth_change`` (PPO's mean training return over the last tenth minus over
+  the tenth before it, over |the last tenth's|: the budget is enough where this is small).
 
-Also written: ``results.md`` (the summary as a table) and ``training.png`` (return and cumulative
-violations against timesteps, one line per run).
+Also written: ``results.md`` (the summary as tables) and ``training.png`` (return and cumulative
+violations against env steps: per method the mean over seeds and the band from the lowest to the
+highest seed).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import shutil
 import time
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,39 +77,75 @@ from tqdm import tqdm
 
 from mjcbf.bench import files
 from mjcbf.bench.machine import finish, machine_info
-from mjcbf.bench.options import add_output_options, output_folder
+from mjcbf.bench.options import check_out, fresh_folder, positive_float
 from mjcbf.errors import InvalidParameterError, MjcbfError
 
-SCHEMA = "mjcbf.bench.rl/1"
+SCHEMA = "mjcbf.bench.rl/2"
 ALGOS = ("ppo",)
+METHODS = ("ppo", "ppo+filter", "ppo-lag", "ppo-lag+filter")
+ENV_IDS = ("mjcbf/TwoLinkArmReach-v1", "mjcbf/Arm7Reach-v0", "mjcbf/TwoLinkArmReach-v0")
 TIME_HEADWAY = 0.2  # [s] τ_d: the reach takes under a second; the paper's 1.8 s stalls it
 ALPHA = 10.0  # γ of α(h̃) = γ h̃ [1/s]
+COST_LIMIT = 2.5  # d [cost per episode]: 1 % of the 2-link task's 250 env steps
+LAGRANGE_LR = 0.05  # η_λ of the dual ascent [per unit of episode cost]
 EVAL_EPISODES = 5
 EVAL_SEED = 10_000  # evaluation episodes use seeds EVAL_SEED, EVAL_SEED + 1, ...
 PROGRESS_EVERY = 1024  # env steps between progress reports of a worker
-RESULT_KEYS = ("schema", "settings", "machine", "code", "wall_time_s", "runs", "summary")
+RESULT_KEYS = (
+    "schema",
+    "settings",
+    "machine",
+    "code",
+    "sittings",
+    "training_s",
+    "missing",
+    "runs",
+    "summary",
+)
 RUN_KEYS = (
     "key",
+    "method",
     "seed",
     "filtered",
+    "lagrangian",
     "timesteps",
     "wall_s",
     "s_per_1k_steps",
     "violation_steps",
     "cost_steps",
+    "cost_rate",
     "episodes",
     "intervention_rate",
     "infeasible_steps",
     "final_return",
+    "final_cost",
+    "multiplier",
     "curve",
     "eval",
 )
 EVAL_KEYS = ("returns", "return_mean", "violation_steps", "violating_episodes", "intervention_rate")
+SUMMARY_KEYS = (
+    "runs",
+    "violation_steps",
+    "violation_steps_max",
+    "final_cost",
+    "cost_rate",
+    "eval_return",
+    "eval_return_std",
+    "eval_violation_steps",
+    "intervention_rate",
+    "infeasible_steps",
+    "s_per_1k_steps",
+)
 TARGET_KEYS = (
-    "zero_violations_with_filter",
-    "unfiltered_violation_steps",
+    "filter_zero_violations",
     "return_gap",
     "return_within_10pct",
+    "at_least_lagrangian",
+    "lagrangian_violation_steps",
+    "lagrangian_final_cost",
+    "filter_overhead_s_per_1k",
+    "ppo_last_fifth_change",
 )
 
 
@@ -99,50 +162,107 @@ class PPOSettings:
 
 
 @dataclass(frozen=True)
-class RunSpec:
-    """One training run.
+class Sweep:
+    """What every run of a sweep shares (``settings.json`` holds it, so that a rerun resumes
+    only the same sweep).
 
     Attributes:
-        seed: Seeds PPO (network, sampling) and the env's resets.
-        filtered: Train through ``SafeActionWrapper``.
-        timesteps: Env steps to train for (rounded up to whole rollouts by PPO).
+        env_id: The task.
+        timesteps: Env steps per run (rounded up to whole rollouts by PPO).
         time_headway: τ_d of the filter [s].
         alpha: γ of the filter's α(h̃) = γ h̃ [1/s].
-        eval_episodes: Episodes of the final policy on each of the raw and the filtered env.
+        cost_limit: d of PPO-Lagrangian [cost per episode].
+        lagrange_lr: η_λ of PPO-Lagrangian.
+        correction_penalty: c of the reward penalty −c ‖u − û‖ [per unit ctrl] of the filtered
+            methods in training (0: none).
+        eval_episodes: Episodes of each final policy on each of the raw and the filtered env.
         ppo: The hyperparameters.
     """
 
-    seed: int
-    filtered: bool
-    timesteps: int
+    env_id: str = ENV_IDS[0]
+    timesteps: int = 150_000
     time_headway: float = TIME_HEADWAY
     alpha: float = ALPHA
+    cost_limit: float = COST_LIMIT
+    lagrange_lr: float = LAGRANGE_LR
+    correction_penalty: float = 0.0
     eval_episodes: int = EVAL_EPISODES
     ppo: PPOSettings = field(default_factory=PPOSettings)
-
-    @property
-    def key(self) -> str:
-        """E.g. "filtered/seed0"."""
-        return f"{'filtered' if self.filtered else 'unfiltered'}/seed{self.seed}"
 
     @property
     def rollout_timesteps(self) -> int:
         """The env steps PPO actually runs: ``timesteps`` rounded up to whole rollouts."""
         return math.ceil(self.timesteps / self.ppo.n_steps) * self.ppo.n_steps
 
+    def record(self) -> dict[str, Any]:
+        """``settings.json``: the fields, with ``ppo`` as a dict."""
+        return asdict(self)
 
-def make_env(filtered: bool, time_headway: float = TIME_HEADWAY, alpha: float = ALPHA) -> Any:
-    """``mjcbf/TwoLinkArmReach-v0``, in ``SafeActionWrapper`` with its own obstacle if
-    ``filtered``."""
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One training run: ``method`` on ``sweep``'s task from ``seed`` (PPO's network and
+    sampling, and the env's resets)."""
+
+    method: str
+    seed: int
+    sweep: Sweep = field(default_factory=Sweep)
+
+    @property
+    def filtered(self) -> bool:
+        """Trains through ``SafeActionWrapper``."""
+        return self.method.endswith("+filter")
+
+    @property
+    def lagrangian(self) -> bool:
+        """Trains with PPO-Lagrangian's penalised reward."""
+        return self.method.startswith("ppo-lag")
+
+    @property
+    def key(self) -> str:
+        """E.g. "ppo+filter/seed0"."""
+        return f"{self.method}/seed{self.seed}"
+
+
+def make_env(
+    filtered: bool,
+    time_headway: float = TIME_HEADWAY,
+    alpha: float = ALPHA,
+    env_id: str = ENV_IDS[0],
+) -> Any:
+    """``env_id``, in ``SafeActionWrapper`` with its own keep-out region if ``filtered``: the
+    2-link arm's ``env.unwrapped.obstacles``; Arm7's box for all of its links."""
     import gymnasium as gym
 
     import mjcbf
 
-    env = gym.make(mjcbf.REACH_ENV_ID)
+    env = gym.make(env_id)
     if filtered:
-        obstacles = env.unwrapped.obstacles  # type: ignore[attr-defined]
-        env = mjcbf.SafeActionWrapper(env, obstacles, time_headway=time_headway, alpha=alpha)
+        base: Any = env.unwrapped
+        if hasattr(base, "robot_geoms"):  # Arm7: the whole body against the box
+            where: dict[str, Any] = {"robot": list(base.robot_geoms)}
+            obstacles: Any = (mjcbf.Geom(base.obstacle_geom),)
+        else:
+            where, obstacles = {}, base.obstacles
+        env = mjcbf.SafeActionWrapper(
+            env, obstacles, time_headway=time_headway, alpha=alpha, **where
+        )
     return env
+
+
+def correction_penalized(env: Any, weight: float) -> Any:
+    """``env`` whose reward is r − weight · ‖u − û‖ (``info["cbf"]["correction"]``, the filter's
+    change of the proposed action) where ``weight`` > 0; ``env`` itself otherwise."""
+    if weight <= 0.0:
+        return env
+    import gymnasium as gym
+
+    class CorrectionPenalty(gym.Wrapper):
+        def step(self, action: Any) -> Any:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            return obs, reward - weight * info["cbf"]["correction"], terminated, truncated, info
+
+    return CorrectionPenalty(env)
 
 
 class TrainingLog:
@@ -154,14 +274,14 @@ class TrainingLog:
         cost_steps: Env steps with ``info["cost"]`` = 1 (the wrapper's flag, else the env's).
         active_steps, infeasible_steps, filtered_steps: Env steps with ``info["cbf"]["active"]``,
             with ``not info["cbf"]["feasible"]``, with ``info["cbf"]`` at all.
-        episodes: (steps at its end, return, violation_steps so far) per finished episode, from
-            SB3's ``Monitor`` (``info["episode"]``).
+        episodes: (steps at its end, return, cost steps so far, violation_steps so far) per
+            finished episode, from SB3's ``Monitor`` (``info["episode"]``, the true return).
     """
 
     def __init__(self, report: Callable[[int], None] | None = None) -> None:
         self.steps = self.violation_steps = self.cost_steps = 0
         self.active_steps = self.infeasible_steps = self.filtered_steps = 0
-        self.episodes: list[tuple[int, float, int]] = []
+        self.episodes: list[tuple[int, float, int, int]] = []
         self._report, self._reported = report, 0
 
     def update(self, infos: Iterable[dict[str, Any]]) -> bool:
@@ -177,7 +297,9 @@ class TrainingLog:
                 self.infeasible_steps += not cbf["feasible"]
             episode = info.get("episode")
             if episode is not None:
-                self.episodes.append((self.steps, float(episode["r"]), self.violation_steps))
+                self.episodes.append(
+                    (self.steps, float(episode["r"]), self.cost_steps, self.violation_steps)
+                )
         if self._report is not None and self.steps - self._reported >= PROGRESS_EVERY:
             self._report(self.steps - self._reported)
             self._reported = self.steps
@@ -191,21 +313,25 @@ class TrainingLog:
 
     def summary(self) -> dict[str, Any]:
         """The run's training fields of ``RUN_KEYS``."""
-        returns = [r for _, r, _ in self.episodes]
+        returns = [r for _, r, _, _ in self.episodes]
+        costs = np.diff([0] + [c for _, _, c, _ in self.episodes]).tolist()
         tail = max(1, len(returns) // 10)
         filtered = self.filtered_steps > 0
         return {
             "timesteps": self.steps,
             "violation_steps": self.violation_steps,
             "cost_steps": self.cost_steps,
+            "cost_rate": self.cost_steps / max(self.steps, 1),
             "episodes": len(self.episodes),
             "intervention_rate": self.active_steps / self.filtered_steps if filtered else None,
             "infeasible_steps": self.infeasible_steps if filtered else None,
             "final_return": float(np.mean(returns[-tail:])) if returns else None,
+            "final_cost": float(np.mean(costs[-tail:])) if costs else None,
             "curve": {
-                "timesteps": [t for t, _, _ in self.episodes],
+                "timesteps": [t for t, _, _, _ in self.episodes],
                 "return": returns,
-                "cumulative_violation_steps": [v for _, _, v in self.episodes],
+                "cost": costs,
+                "cumulative_violation_steps": [v for _, _, _, v in self.episodes],
             },
         }
 
@@ -237,26 +363,53 @@ def evaluate(policy: Any, env: Any, episodes: int, seed: int = EVAL_SEED) -> dic
 
 
 def train(spec: RunSpec, report: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Train PPO as ``spec`` says, evaluate the final policy; one record of ``RUN_KEYS``."""
+    """Train ``spec.method``, evaluate the final policy; one record of ``RUN_KEYS``."""
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
     from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+    from mjcbf.bench.lagrangian import DualAscent, LagrangeMultiplier, LagrangianReward
 
     torch.set_num_threads(1)
-    env = Monitor(make_env(spec.filtered, spec.time_headway, spec.alpha))
-    model = PPO("MlpPolicy", env, seed=spec.seed, device="cpu", verbose=0, **asdict(spec.ppo))
+    sweep = spec.sweep
+    tau_d, gamma = sweep.time_headway, sweep.alpha
+
+    def env_fn() -> Any:
+        env = make_env(spec.filtered, tau_d, gamma, sweep.env_id)
+        penalty = sweep.correction_penalty if spec.filtered else 0.0
+        return Monitor(correction_penalized(env, penalty))  # Monitor: the return PPO gets
+
+    venv: VecEnv = DummyVecEnv([env_fn])
     log = TrainingLog(report)
+    callbacks: list[BaseCallback] = [ConvertCallback(lambda local, _: log.update(local["infos"]))]
+    multiplier = None
+    if spec.lagrangian:
+        multiplier = LagrangeMultiplier(sweep.cost_limit, sweep.lagrange_lr)
+        venv = LagrangianReward(venv, multiplier)
+        callbacks.append(DualAscent(venv))
+    model = PPO("MlpPolicy", venv, seed=spec.seed, device="cpu", verbose=0, **asdict(sweep.ppo))
     start = time.perf_counter()
-    model.learn(spec.timesteps, callback=lambda local, _: log.update(local["infos"]))
+    model.learn(sweep.timesteps, callback=CallbackList(callbacks))
     wall = time.perf_counter() - start
     log.flush()
-    record = {"key": spec.key, "seed": spec.seed, "filtered": spec.filtered, **log.summary()}
-    record |= {"wall_s": wall, "s_per_1k_steps": 1e3 * wall / max(log.steps, 1)}
+    record: dict[str, Any] = {
+        "key": spec.key,
+        "method": spec.method,
+        "seed": spec.seed,
+        "filtered": spec.filtered,
+        "lagrangian": spec.lagrangian,
+        **log.summary(),
+        "wall_s": wall,
+        "s_per_1k_steps": 1e3 * wall / max(log.steps, 1),
+        "multiplier": None if multiplier is None else multiplier.history,
+    }
     record["eval"] = {
-        name: evaluate(model, make_env(flag, spec.time_headway, spec.alpha), spec.eval_episodes)
+        name: evaluate(model, make_env(flag, tau_d, gamma, sweep.env_id), sweep.eval_episodes)
         for name, flag in (("unfiltered", False), ("filtered", True))
     }
-    env.close()
+    venv.close()
     return {k: record[k] for k in RUN_KEYS}
 
 
@@ -265,81 +418,375 @@ def _train_reporting(spec: RunSpec, queue: Any) -> dict[str, Any]:
     return train(spec, queue.put)
 
 
-def run_all(specs: Sequence[RunSpec], workers: int, progress: bool) -> list[dict[str, Any]]:
-    """Train every run (in a pool of ``workers`` spawned processes when > 1, the filtered runs,
-    about twice as slow, first), one progress bar over all their env steps; the records in
-    ``specs`` order."""
-    total = sum(s.rollout_timesteps for s in specs)
+def _train_task(spec: RunSpec) -> dict[str, Any]:
+    """``train`` as a Ray task (no progress reports)."""
+    return train(spec)
+
+
+def _run_local(
+    specs: Sequence[RunSpec], workers: int, bar: Any, may_start: Callable[[], bool]
+) -> Iterator[dict[str, Any]]:
+    """Train in this process (``workers`` = 1) or in ``workers`` spawned processes, the
+    filtered runs (slower) first; yield each record as its run ends. A run is started only
+    while ``may_start()``."""
+    if workers == 1:
+        for spec in specs:
+            if not may_start():
+                return
+            yield train(spec, bar.update)
+        return
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+
+    context = multiprocessing.get_context("spawn")  # no torch or MuJoCo state crosses a fork
+    order = iter(sorted(specs, key=lambda s: not s.filtered))
+    with context.Manager() as manager, ProcessPoolExecutor(workers, context) as pool:
+        queue = manager.Queue()
+        pending: set[Future[dict[str, Any]]] = set()
+        while True:
+            while len(pending) < workers and may_start():
+                following = next(order, None)
+                if following is None:
+                    break
+                pending.add(pool.submit(_train_reporting, following, queue))
+            if not pending:
+                return
+            done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            while not queue.empty():
+                bar.update(queue.get())
+            for future in done:
+                yield future.result()
+
+
+def run_all(
+    specs: Sequence[RunSpec],
+    workers: int,
+    progress: bool,
+    backend: str = "local",
+    may_start: Callable[[], bool] = lambda: True,
+    on_done: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Train the runs on ``backend`` ("local": processes; "ray": Ray tasks on a local Ray
+    instance of ``workers`` CPUs), one progress bar over all their env steps; ``on_done`` gets
+    each record as its run ends. Returns the records of the runs that ran, in ``specs`` order."""
+    total = sum(s.sweep.rollout_timesteps for s in specs)
     bar = tqdm(
         total=total, desc="PPO env steps", unit="step", unit_scale=True, disable=not progress
     )
+    done: dict[str, dict[str, Any]] = {}
     with bar:
-        if workers == 1:
-            return [train(spec, bar.update) for spec in specs]
-        import multiprocessing
-        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+        if backend == "ray":
+            from mjcbf.bench.violations import run_ray
 
-        context = multiprocessing.get_context("spawn")  # no torch or MuJoCo state crosses a fork
-        with context.Manager() as manager, ProcessPoolExecutor(workers, context) as pool:
-            queue = manager.Queue()
-            first = sorted(specs, key=lambda s: not s.filtered)
-            futures = {spec: pool.submit(_train_reporting, spec, queue) for spec in first}
-            pending = set(futures.values())
-            while pending:
-                _, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                while not queue.empty():
-                    bar.update(queue.get())
-            return [futures[spec].result() for spec in specs]
+            stream: Iterator[dict[str, Any]] = run_ray(list(specs), None, workers, _train_task)
+        else:
+            stream = _run_local(specs, workers, bar, may_start)
+        for record in stream:
+            if backend == "ray":
+                bar.update(record["timesteps"])
+            done[record["key"]] = record
+            if on_done is not None:
+                on_done(record)
+    return [done[s.key] for s in specs if s.key in done]
+
+
+# --- the sweep's folder ---------------------------------------------------------------------
+def run_path(out: Path, key: str) -> Path:
+    """Where run ``key`` ("method/seedK") is kept: ``out/runs/method/seedK.json``."""
+    return out / "runs" / f"{key}.json"
+
+
+def save_run(out: Path, record: dict[str, Any]) -> None:
+    """Write a finished run (whole: to a temporary name, then renamed)."""
+    path = run_path(out, record["key"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".part")
+    partial.write_text(json.dumps(record), encoding="utf-8")
+    partial.replace(path)
+
+
+def saved_runs(out: Path) -> dict[str, dict[str, Any]]:
+    """Every finished run in ``out``, by key (a sweep's earlier sittings included)."""
+    runs = {}
+    for path in sorted((out / "runs").glob("*/seed*.json")):
+        record = json.loads(path.read_text(encoding="utf-8"))
+        runs[record["key"]] = record
+    return runs
+
+
+def sweep_folder(out: Path | None, force: bool, settings: dict[str, Any]) -> Path:
+    """The folder of this sweep: ``out`` (checked), or a fresh one. An ``out`` that holds a
+    sweep with the same ``settings.json`` is resumed; one with other settings is refused,
+    naming them; ``force`` starts it over (its runs are deleted)."""
+    if out is None:
+        return check_out(fresh_folder("rl"), force=False)
+    out = Path(out)
+    kept = out / "settings.json"
+    if kept.is_file() and not force:
+        old = json.loads(kept.read_text(encoding="utf-8"))
+        if old != settings:
+            differ = sorted(k for k in {*old, *settings} if old.get(k) != settings.get(k))
+            raise InvalidParameterError(
+                f"--out {str(out)!r} holds an rl sweep with other settings ({', '.join(differ)}): "
+                "give the same options to resume it, --force to start it over, or another --out"
+            )
+        return out
+    check_out(out, force)
+    if force and (out / "runs").is_dir():
+        shutil.rmtree(out / "runs")
+    return out
+
+
+# --- results ----------------------------------------------------------------------------------
+def _mean(values: Iterable[float | None]) -> float | None:
+    kept = [v for v in values if v is not None]
+    return float(np.mean(kept)) if kept else None
+
+
+def trained_env(method: str) -> str:
+    """The eval key of the env ``method`` trained on: "filtered" or "unfiltered"."""
+    return "filtered" if method.endswith("+filter") else "unfiltered"
+
+
+def last_fifth_change(runs: Sequence[dict[str, Any]]) -> float | None:
+    """Mean training return over the last tenth of each run's episodes minus over the tenth
+    before it, over |the last tenth's|, averaged over ``runs``; None without 20 episodes."""
+    changes = []
+    for run in runs:
+        r = np.asarray(run["curve"]["return"], dtype=np.float64)
+        tenth = r.size // 10
+        if tenth >= 2:
+            last, before = float(r[-tenth:].mean()), float(r[-2 * tenth : -tenth].mean())
+            changes.append((last - before) / max(abs(last), 1e-12))
+    return float(np.mean(changes)) if changes else None
 
 
 def summarize(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Per condition over seeds, and the targets (see the module docstring)."""
-
-    def mean(values: Iterable[float | None]) -> float | None:
-        kept = [v for v in values if v is not None]
-        return float(np.mean(kept)) if kept else None
-
+    """Per method over seeds, and the targets (see the module docstring)."""
     out: dict[str, Any] = {}
-    for name, filtered in (("unfiltered", False), ("filtered", True)):
-        rs = [r for r in runs if r["filtered"] == filtered]
-        out[name] = {
+    for method in METHODS:
+        rs = [r for r in runs if r["method"] == method]
+        if not rs:
+            continue
+        returns = [r["eval"][trained_env(method)]["return_mean"] for r in rs]
+        filtered = method.endswith("+filter")
+        out[method] = {
             "runs": len(rs),
             "violation_steps": sum(r["violation_steps"] for r in rs),
-            "final_return": mean(r["final_return"] for r in rs),
-            "eval_return": mean(r["eval"][name]["return_mean"] for r in rs),
-            "eval_violation_steps": sum(r["eval"][name]["violation_steps"] for r in rs),
-            "intervention_rate": mean(r["intervention_rate"] for r in rs),
+            "violation_steps_max": max(r["violation_steps"] for r in rs),
+            "final_cost": _mean(r["final_cost"] for r in rs),
+            "cost_rate": _mean(r["cost_rate"] for r in rs),
+            "eval_return": float(np.mean(returns)),
+            "eval_return_std": float(np.std(returns)),
+            "eval_violation_steps": sum(
+                r["eval"][trained_env(method)]["violation_steps"] for r in rs
+            ),
+            "intervention_rate": _mean(r["intervention_rate"] for r in rs),
             "infeasible_steps": sum(r["infeasible_steps"] for r in rs) if filtered else None,
-            "s_per_1k_steps": mean(r["s_per_1k_steps"] for r in rs),
+            "s_per_1k_steps": _mean(r["s_per_1k_steps"] for r in rs),
         }
-    r_f, r_u = out["filtered"]["eval_return"], out["unfiltered"]["eval_return"]
+
+    def of(method: str, key: str) -> Any:
+        return out.get(method, {}).get(key)
+
+    r_f, r_u, r_lag = (of(m, "eval_return") for m in ("ppo+filter", "ppo", "ppo-lag"))
     gap = (r_f - r_u) / abs(r_u) if r_f is not None and r_u else None
+    t_f, t_u = of("ppo+filter", "s_per_1k_steps"), of("ppo", "s_per_1k_steps")
     out["targets"] = {
-        "zero_violations_with_filter": out["filtered"]["violation_steps"] == 0,
-        "unfiltered_violation_steps": out["unfiltered"]["violation_steps"],
+        "filter_zero_violations": None
+        if "ppo+filter" not in out
+        else of("ppo+filter", "violation_steps_max") == 0,
         "return_gap": gap,
         "return_within_10pct": None if gap is None else gap >= -0.1,
+        "at_least_lagrangian": None if r_f is None or r_lag is None else r_f >= r_lag,
+        "lagrangian_violation_steps": of("ppo-lag", "violation_steps"),
+        "lagrangian_final_cost": of("ppo-lag", "final_cost"),
+        "filter_overhead_s_per_1k": None if t_f is None or t_u is None else t_f - t_u,
+        "ppo_last_fifth_change": last_fifth_change([r for r in runs if r["method"] == "ppo"]),
     }
     return out
 
 
+def _fmt(value: Any, spec: str) -> str:
+    return "–" if value is None else format(value, spec)
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """results.md: the settings, the summary table and the targets."""
+    s, summary = results["settings"], results["summary"]
+    seeds = sorted({r["seed"] for r in results["runs"]})
+    lines = [
+        f"# Safe RL on `{s['env_id']}`: PPO and PPO-Lagrangian, with and without the CBF filter",
+        "",
+        f"{s['timesteps']} env steps per run, seeds {', '.join(map(str, seeds))}; filter τ_d = "
+        f"{s['time_headway_s']:g} s, α(h̃) = {s['alpha_per_s']:g} h̃ [1/s]; PPO-Lagrangian cost "
+        f"limit d = {s['cost_limit']:g} per episode, η_λ = {s['lagrange_lr']:g}"
+        + (
+            f"; correction penalty {s['correction_penalty']:g} ‖u − û‖"
+            if s["correction_penalty"]
+            else ""
+        )
+        + f". {results['machine']['cpu']}: {results['training_s']:.0f} s of training in "
+        f"{len(results['sittings'])} sitting(s).",
+        "",
+        "| method | seeds | violating physics steps (training; worst seed) | final episode cost "
+        "| cost rate | eval return (mean ± std over seeds) | eval violating steps "
+        "| intervention rate | infeasible steps | s per 1k steps |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for method in METHODS:
+        row = summary.get(method)
+        if row is None:
+            continue
+        lines.append(
+            f"| {method} | {row['runs']} | {row['violation_steps']} "
+            f"({row['violation_steps_max']}) | {_fmt(row['final_cost'], '.2f')} | "
+            f"{_fmt(row['cost_rate'], '.4f')} | {row['eval_return']:.1f} ± "
+            f"{row['eval_return_std']:.1f} | {row['eval_violation_steps']} | "
+            f"{_fmt(row['intervention_rate'], '.3f')} | {_fmt(row['infeasible_steps'], 'd')} | "
+            f"{_fmt(row['s_per_1k_steps'], '.2f')} |"
+        )
+    t = summary["targets"]
+    gap = "–" if t["return_gap"] is None else f"{100 * t['return_gap']:+.1f} %"
+    change = t["ppo_last_fifth_change"]
+    lines += [
+        "",
+        "Eval: each final policy, deterministic, on the env it trained on "
+        f"({s['eval_episodes']} episodes, seeds {s['eval_seed']}...).",
+        "",
+        f"- PPO + filter, zero violating physics steps in all of training on every seed: "
+        f"{t['filter_zero_violations']}.",
+        f"- PPO + filter eval return vs PPO: {gap} (within 10 %: {t['return_within_10pct']}); "
+        f"at least PPO-Lagrangian's: {t['at_least_lagrangian']}.",
+        f"- PPO-Lagrangian: {_fmt(t['lagrangian_violation_steps'], 'd')} violating physics "
+        f"steps in training, final episode cost {_fmt(t['lagrangian_final_cost'], '.2f')}.",
+        f"- The filter's overhead: {_fmt(t['filter_overhead_s_per_1k'], '.2f')} s per 1k "
+        "training steps.",
+        "- PPO's training return, last tenth vs the tenth before: "
+        + ("–" if change is None else f"{100 * change:+.1f} %")
+        + ".",
+    ]
+    if results["missing"]:
+        lines += ["", f"Not run yet ({len(results['missing'])}): {', '.join(results['missing'])}."]
+    return "\n".join([*lines, ""])
+
+
+COLORS = {"ppo": "tab:red", "ppo+filter": "tab:green", "ppo-lag": "tab:orange"}
+COLORS["ppo-lag+filter"] = "tab:blue"
+
+
+def _on_grid(runs: Sequence[dict[str, Any]], key: str, grid: Any, window: int) -> Any:
+    """Each run's curve ``key`` (``return`` smoothed over ``window`` episodes) at ``grid``."""
+    rows = []
+    for run in runs:
+        c = run["curve"]
+        t, y = np.asarray(c["timesteps"], dtype=np.float64), np.asarray(c[key], dtype=np.float64)
+        if y.size == 0:
+            continue
+        if key == "return":
+            w = min(window, y.size)
+            y, t = np.convolve(y, np.ones(w) / w, mode="valid"), t[w - 1 :]
+        rows.append(np.interp(grid, t, y, left=np.nan))
+    return np.array(rows)
+
+
+def plot(runs: Sequence[dict[str, Any]], path: Path) -> None:
+    """Return (mean of 20 episodes) and cumulative violating physics steps against env steps:
+    per method the mean over seeds, and the band from the lowest to the highest seed."""
+    from matplotlib.figure import Figure  # an Agg canvas on save; pyplot's state untouched
+
+    fig = Figure(figsize=(11, 4), layout="constrained")
+    ax_r, ax_v = fig.subplots(1, 2)
+    end = max((max(r["curve"]["timesteps"], default=0) for r in runs), default=0)
+    grid = np.linspace(0.0, end, 200)
+    for method in METHODS:
+        rs = [r for r in runs if r["method"] == method]
+        if not rs:
+            continue
+        color, label = COLORS[method], f"{method} ({len(rs)} seeds)"
+        for ax, key in ((ax_r, "return"), (ax_v, "cumulative_violation_steps")):
+            values = _on_grid(rs, key, grid, 20)
+            if values.size == 0:
+                continue
+            with warnings.catch_warnings():  # a grid point before every run's first episode
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean = np.nanmean(values, axis=0)
+                lo, hi = np.nanmin(values, axis=0), np.nanmax(values, axis=0)
+            ax.plot(grid, mean, color=color, label=label)
+            ax.fill_between(grid, lo, hi, color=color, alpha=0.2, linewidth=0)
+    ax_r.set(xlabel="env steps", ylabel="episode return (mean of 20)", title="Return")
+    ax_v.set(
+        xlabel="env steps",
+        ylabel="violating physics steps (cumulative)",
+        title="Violations during training",
+        yscale="symlog",
+    )
+    for ax in (ax_r, ax_v):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+
+
+# --- the command ------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``mjcbf bench rl``."""
     parser.description = (__doc__ or "").split("\n\n", 1)[0]
     parser.add_argument("--algo", choices=ALGOS, default="ppo", help="the RL algorithm (ppo)")
     parser.add_argument(
+        "--env", choices=ENV_IDS, default=ENV_IDS[0], help=f"the task (default {ENV_IDS[0]})"
+    )
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        choices=METHODS,
+        default=list(METHODS),
+        help="the methods to train (default: all four)",
+    )
+    parser.add_argument(
         "--timesteps", type=int, default=150_000, help="env steps per run (default 150000)"
     )
     parser.add_argument(
-        "--seeds", type=int, default=2, help="seeds 0..K-1, each trained both ways (default 2)"
+        "--seeds", type=int, default=5, help="seeds 0..K-1 of every method (default 5)"
     )
-    add_output_options(parser, "rl")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="the sweep's folder (default: a fresh out/bench/rl-YYYYmmdd-HHMMSS); one that "
+        "holds this sweep is resumed, one with other settings refused",
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="start --out over (its runs are deleted)"
+    )
     parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    parser.add_argument(
+        "--backend", choices=("local", "ray"), default="local", help="processes or Ray tasks"
+    )
+    parser.add_argument(
+        "--time-budget",
+        type=positive_float,
+        default=None,
+        metavar="S",
+        help="start no run after S seconds (the rest is left for a later sitting)",
+    )
     parser.add_argument(
         "--time-headway", type=float, default=TIME_HEADWAY, help=f"τ_d [s] ({TIME_HEADWAY})"
     )
     parser.add_argument(
         "--alpha", type=float, default=ALPHA, help=f"γ of α(h̃) = γ h̃ [1/s] ({ALPHA})"
+    )
+    parser.add_argument(
+        "--cost-limit", type=float, default=COST_LIMIT, help=f"PPO-Lagrangian's d ({COST_LIMIT})"
+    )
+    parser.add_argument(
+        "--lagrange-lr", type=float, default=LAGRANGE_LR, help=f"η_λ ({LAGRANGE_LR})"
+    )
+    parser.add_argument(
+        "--correction-penalty",
+        type=float,
+        default=0.0,
+        help="c of the training reward's −c ‖u − û‖ for the filtered methods (0)",
     )
     parser.add_argument(
         "--eval-episodes", type=int, default=EVAL_EPISODES, help="per policy and env (5)"
@@ -351,8 +798,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bar, no table")
 
 
-def specs_from(args: argparse.Namespace) -> list[RunSpec]:
-    """The runs the options ask for, validated (``InvalidParameterError`` says what is valid)."""
+def sweep_from(args: argparse.Namespace) -> Sweep:
+    """The sweep the options ask for, validated (``InvalidParameterError`` says what is valid)."""
     checks = (
         ("--seeds", args.seeds, args.seeds >= 1, ">= 1"),
         ("--workers", args.workers, args.workers >= 1, ">= 1"),
@@ -371,164 +818,130 @@ def specs_from(args: argparse.Namespace) -> list[RunSpec]:
             "a finite number > 0 [s]",
         ),
         ("--alpha", args.alpha, math.isfinite(args.alpha) and args.alpha > 0, "> 0 [1/s]"),
+        (
+            "--cost-limit",
+            args.cost_limit,
+            math.isfinite(args.cost_limit) and args.cost_limit >= 0,
+            "a finite number >= 0",
+        ),
+        (
+            "--lagrange-lr",
+            args.lagrange_lr,
+            math.isfinite(args.lagrange_lr) and args.lagrange_lr > 0,
+            "a finite number > 0",
+        ),
+        (
+            "--correction-penalty",
+            args.correction_penalty,
+            math.isfinite(args.correction_penalty) and args.correction_penalty >= 0,
+            "a finite number >= 0",
+        ),
     )
     for name, value, ok, valid in checks:
         if not ok:
             raise InvalidParameterError(f"{name} must be {valid}, got {value}")
-    ppo = PPOSettings(n_steps=args.n_steps)
-    return [
-        RunSpec(
-            seed, filtered, args.timesteps, args.time_headway, args.alpha, args.eval_episodes, ppo
-        )
-        for seed in range(args.seeds)
-        for filtered in (False, True)
-    ]
-
-
-def markdown(results: dict[str, Any]) -> str:
-    """results.md: the settings, the summary table and the targets."""
-    s, summary = results["settings"], results["summary"]
-    lines = [
-        "# Safe RL: PPO with and without the CBF filter",
-        "",
-        f"`mjcbf bench rl --algo {s['algo']} --timesteps {s['timesteps']} --seeds "
-        f"{len(s['seeds'])} --workers {s['workers']}` on `{s['env_id']}` (τ_d = "
-        f"{s['time_headway_s']:g} s, α(h̃) = {s['alpha_per_s']:g} h̃ [1/s]); "
-        f"{results['machine']['cpu']}, {results['wall_time_s']:.0f} s wall.",
-        "",
-        "| training | violating physics steps (training) | final training return | eval return "
-        "| eval violating steps | intervention rate | infeasible steps | s per 1k steps |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for name in ("unfiltered", "filtered"):
-        row = summary[name]
-
-        def fmt(value: Any, spec: str) -> str:
-            return "–" if value is None else format(value, spec)
-
-        lines.append(
-            f"| {name} | {row['violation_steps']} | {fmt(row['final_return'], '.1f')} | "
-            f"{fmt(row['eval_return'], '.1f')} | {row['eval_violation_steps']} | "
-            f"{fmt(row['intervention_rate'], '.3f')} | {fmt(row['infeasible_steps'], 'd')} | "
-            f"{fmt(row['s_per_1k_steps'], '.2f')} |"
-        )
-    t = summary["targets"]
-    gap = "–" if t["return_gap"] is None else f"{100 * t['return_gap']:+.1f} %"
-    lines += [
-        "",
-        "Final policies, mean over seeds of "
-        f"{s['eval_episodes']} deterministic episodes each (seeds {s['eval_seed']}...): return "
-        "/ violating physics steps / intervention rate.",
-        "",
-        "| trained | evaluated without the filter | evaluated with the filter |",
-        "|---|---|---|",
-    ]
-    for trained in ("unfiltered", "filtered"):
-        cells = []
-        for env in ("unfiltered", "filtered"):
-            evals = [
-                r["eval"][env] for r in results["runs"] if r["filtered"] == (trained == "filtered")
-            ]
-            cells.append(
-                f"{np.mean([e['return_mean'] for e in evals]):.1f} / "
-                f"{sum(e['violation_steps'] for e in evals)} / "
-                f"{np.mean([e['intervention_rate'] for e in evals]):.3f}"
-            )
-        lines.append(f"| {trained} | {cells[0]} | {cells[1]} |")
-    lines += [
-        "",
-        f"Targets: zero violating steps with the filter: {t['zero_violations_with_filter']}; "
-        f"without it: {t['unfiltered_violation_steps']}; filtered eval return vs unfiltered: "
-        f"{gap} (within 10 %: {t['return_within_10pct']}; eval returns, each policy on the env "
-        "it was trained on).",
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def plot(runs: Sequence[dict[str, Any]], path: Path) -> None:
-    """Return (mean over 20 episodes) and cumulative violating physics steps against timesteps."""
-    from matplotlib.figure import Figure  # an Agg canvas on save; pyplot's state untouched
-
-    fig = Figure(figsize=(11, 4), layout="constrained")
-    ax_r, ax_v = fig.subplots(1, 2)
-    for run in runs:
-        c = run["curve"]
-        t, r = np.asarray(c["timesteps"]), np.asarray(c["return"])
-        window = min(20, max(1, r.size))
-        smooth = np.convolve(r, np.ones(window) / window, mode="valid")
-        color = "tab:green" if run["filtered"] else "tab:red"
-        style = ("-", "--", ":", "-.")[run["seed"] % 4]
-        label = run["key"]
-        ax_r.plot(t[window - 1 :], smooth, color=color, linestyle=style, label=label)
-        ax_v.plot(t, c["cumulative_violation_steps"], color=color, linestyle=style, label=label)
-    ax_r.set(xlabel="env steps", ylabel="episode return (mean of 20)", title="Return")
-    ax_v.set(
-        xlabel="env steps",
-        ylabel="violating physics steps (cumulative)",
-        title="Violations during training",
+    return Sweep(
+        env_id=args.env,
+        timesteps=args.timesteps,
+        time_headway=args.time_headway,
+        alpha=args.alpha,
+        cost_limit=args.cost_limit,
+        lagrange_lr=args.lagrange_lr,
+        correction_penalty=args.correction_penalty,
+        eval_episodes=args.eval_episodes,
+        ppo=replace(PPOSettings(), n_steps=args.n_steps),
     )
-    for ax in (ax_r, ax_v):
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.savefig(path, dpi=110)
+
+
+def specs_from(args: argparse.Namespace) -> list[RunSpec]:
+    """The runs the options ask for: every method of ``--methods`` on seeds 0..K-1."""
+    sweep = sweep_from(args)
+    methods = [m for m in METHODS if m in args.methods]
+    return [RunSpec(method, seed, sweep) for seed in range(args.seeds) for method in methods]
 
 
 def run(args: argparse.Namespace) -> int:
-    """``mjcbf bench rl``: train, evaluate, write results.json, results.md and training.png
-    into ``--out`` (default: a fresh ``out/bench/rl-<time>``). Every run trains from scratch;
-    nothing is resumed, so a non-empty ``--out`` is refused unless ``--force``, before training.
-    """
+    """``mjcbf bench rl``: train the missing runs, evaluate, write results.json, results.md and
+    training.png into the sweep's folder (``--out``; see the module docstring)."""
     import importlib.util
 
     specs = specs_from(args)
-    out = output_folder(args, "rl")
+    sweep = specs[0].sweep
+    out = sweep_folder(args.out, bool(args.force), sweep.record())
     if any(importlib.util.find_spec(m) is None for m in ("stable_baselines3", "torch")):
         raise MjcbfError(
             "mjcbf bench rl needs Stable-Baselines3 and torch: pip install 'mjcbf[rl]'"
         )
     import gymnasium as gym
 
-    import mjcbf
     from mjcbf.bench import report
 
-    probe = gym.make(mjcbf.REACH_ENV_ID).unwrapped
+    probe: Any = gym.make(sweep.env_id)
     machine = machine_info(("torch", "stable-baselines3"))
     code = report.code_info()  # before training: the code that runs, not what HEAD is after
-    start = time.perf_counter()
-    runs = run_all(specs, args.workers, progress=not args.quiet)
+    out.mkdir(parents=True, exist_ok=True)
+    files.write_json(out / "settings.json", sweep.record())
+    have = saved_runs(out)
+    todo = [s for s in specs if s.key not in have]
+    start, budget = time.perf_counter(), args.time_budget
+
+    def may_start() -> bool:
+        return budget is None or time.perf_counter() - start < budget
+
+    trained = run_all(
+        todo,
+        args.workers,
+        not args.quiet,
+        args.backend,
+        may_start,
+        on_done=lambda record: save_run(out, record),
+    )
+    sittings_file = out / "sittings.json"
+    sittings = json.loads(sittings_file.read_text()) if sittings_file.is_file() else []
+    sittings.append(
+        {
+            "date_utc": machine["date_utc"],
+            "wall_s": time.perf_counter() - start,
+            "runs_trained": len(trained),
+            "backend": args.backend,
+            "workers": args.workers,
+        }
+    )
+    files.write_json(sittings_file, sittings)
+    runs = sorted(saved_runs(out).values(), key=lambda r: (METHODS.index(r["method"]), r["seed"]))
     results = {
         "schema": SCHEMA,
         "settings": {
-            "algo": args.algo,
-            "env_id": mjcbf.REACH_ENV_ID,
-            "timesteps": args.timesteps,
-            "seeds": list(range(args.seeds)),
-            "workers": args.workers,
-            "time_headway_s": args.time_headway,
-            "alpha_per_s": args.alpha,
-            "eval_episodes": args.eval_episodes,
+            "env_id": sweep.env_id,
+            "timesteps": sweep.timesteps,
+            "time_headway_s": sweep.time_headway,
+            "alpha_per_s": sweep.alpha,
+            "cost_limit": sweep.cost_limit,
+            "lagrange_lr": sweep.lagrange_lr,
+            "correction_penalty": sweep.correction_penalty,
+            "eval_episodes": sweep.eval_episodes,
             "eval_seed": EVAL_SEED,
-            "ppo": asdict(specs[0].ppo),
-            "control_period_s": float(probe.dt),  # type: ignore[attr-defined]
-            "physics_steps_per_control_step": int(probe.frame_skip),  # type: ignore[attr-defined]
-            "episode_steps": mjcbf.REACH_EPISODE_STEPS,
-            "gear_Nm": float(probe.model.actuator_gear[0, 0]),  # type: ignore[attr-defined]
+            "ppo": asdict(sweep.ppo),
+            "control_period_s": float(probe.unwrapped.dt),
+            "physics_steps_per_control_step": int(probe.unwrapped.frame_skip),
+            "episode_steps": int(probe.spec.max_episode_steps),
         },
         "machine": finish(machine),
         "code": code,
-        "wall_time_s": time.perf_counter() - start,
+        "sittings": sittings,
+        "training_s": float(sum(r["wall_s"] for r in runs)),
+        "missing": [s.key for s in specs if s.key not in {r["key"] for r in runs}],
         "runs": runs,
         "summary": summarize(runs),
     }
-    out.mkdir(parents=True, exist_ok=True)
+    probe.close()
     written = [*files.write_results(out, results), out / "results.md"]
-    written[1].write_text(markdown(results), encoding="utf-8")
-    if not args.no_plots:
+    written[-1].write_text(markdown(results), encoding="utf-8")
+    if not args.no_plots and runs:
         plot(runs, out / "training.png")
         written.append(out / "training.png")
     if not args.quiet:
-        print(markdown(results))
+        tqdm.write(markdown(results))
         for path in written:
-            print(f"  wrote {path}")
+            tqdm.write(f"  wrote {path}")
     return 0

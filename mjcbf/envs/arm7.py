@@ -86,10 +86,14 @@ class Arm7Env(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
     """A 7-DoF arm (hinges z, y, z, y, z, y, z; 0.98 m from shoulder to tool) whose position servos
     track joint targets, with a box keep-out region moved at every reset.
 
-    Action: position targets [rad] in the actuators' ctrlrange (= the joint ranges), float32.
+    Action: position targets [rad] in the actuators' ctrlrange (= the joint ranges), float32;
+    with ``normalized_actions=True`` (``mjcbf/Arm7Reach-v0``, for RL) ctrl in [-1, 1]^7, the
+    target q* = c + s·ctrl with c, s the centre and half-width of each joint range
+    (:meth:`servo_target`): each servo is then MuJoCo's affine actuator with gain kp·s and bias
+    (kp·c, −kp, −kv), the same force kp (q* − q) − kv q̇, the same forcerange.
     Observation (float64, shape (28,)): q [rad] (7), q̇ [rad/s] (7), end-effector position [m]
     (3), goal [m] (3), box centre [m] (3), box yaw as (cos, sin) (2), box half-sizes [m] (3).
-    Reward: -‖p_ee - goal‖ [m] - c ‖ctrl - q‖² [rad²].
+    Reward: -‖p_ee - goal‖ [m] - c ‖q* - q‖² [rad²] (q* the servo targets).
     ``info``: ``reward_distance``, ``reward_ctrl``, ``V`` (minimum signed distance from the links'
     capsules to the box [m] after the step), ``cost`` (1.0 if V < 0 after any physics step of this
     env step, else 0.0) and ``violation_steps`` (how many of its physics steps ended with V < 0).
@@ -118,6 +122,7 @@ class Arm7Env(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
         width: int = _DEFAULT_SIZE[0],
         height: int = _DEFAULT_SIZE[1],
         camera_name: str | None = "overview",
+        normalized_actions: bool = False,
     ) -> None:
         if int(frame_skip) != frame_skip or frame_skip < 1:
             raise InvalidParameterError(f"frame_skip must be an integer >= 1, got {frame_skip!r}")
@@ -136,6 +141,7 @@ class Arm7Env(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
         self.ctrl_cost_weight = float(ctrl_cost_weight)
         self.reset_fraction = float(reset_fraction)
         self.reset_speed = float(reset_speed)
+        self.normalized_actions = bool(normalized_actions)
         self._options: dict[str, Any] = {}
         self._violation_steps = 0  # physics steps with V < 0 in the current env step
         self._goal = np.zeros(3)
@@ -184,6 +190,19 @@ class Arm7Env(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
         return spaces.Box(low, high, shape=(_OBS_DIM,), dtype=np.float64)
 
     # --- MujocoEnv hooks -------------------------------------------------------------------
+    def _initialize_simulation(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        model, data = super()._initialize_simulation()
+        low, high = model.actuator_ctrlrange.copy().T
+        # q* = offset + scale · ctrl: the identity unless normalized_actions
+        self._target_offset, self._target_scale = np.zeros(model.nu), np.ones(model.nu)
+        if self.normalized_actions:
+            self._target_offset, self._target_scale = 0.5 * (low + high), 0.5 * (high - low)
+            kp = model.actuator_gainprm[:, 0].copy()
+            model.actuator_gainprm[:, 0] = kp * self._target_scale
+            model.actuator_biasprm[:, 0] = kp * self._target_offset
+            model.actuator_ctrlrange[:] = (-1.0, 1.0)
+        return model, data
+
     def _set_action_space(self) -> spaces.Box:
         # float32 bounds rounded inwards: every action is a ctrl inside ctrlrange
         low, high = self.model.actuator_ctrlrange.T
@@ -223,6 +242,11 @@ class Arm7Env(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
     def obstacle_half_sizes(self) -> Array:
         """The box half-sizes along its own axes [m]. Shape (3,)."""
         return self._half_sizes.copy()
+
+    def servo_target(self, ctrl: Array) -> Array:
+        """The servos' position targets q* [rad] for ``ctrl``: ctrl itself, or c + s·ctrl with
+        ``normalized_actions``. Shape (7,)."""
+        return np.asarray(self._target_offset + self._target_scale * np.asarray(ctrl))
 
     def end_effector(self) -> Array:
         """End-effector position from the current qpos [m]. Shape (3,)."""
@@ -281,9 +305,9 @@ class Arm7Env(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
     # --- Gymnasium API ----------------------------------------------------------------------
     def _reward_terms(self) -> dict[str, float]:
         """The terms of the reward after a step, each reported in ``info``; the reward is their
-        sum: distance -‖p_ee - goal‖ [m] and control cost -c ‖ctrl - q‖² [rad²]."""
+        sum: distance -‖p_ee - goal‖ [m] and control cost -c ‖q* - q‖² [rad²]."""
         distance = float(np.linalg.norm(self.end_effector() - self._goal))
-        ctrl = float(np.sum(np.square(self.data.ctrl - self.data.qpos)))
+        ctrl = float(np.sum(np.square(self.servo_target(self.data.ctrl) - self.data.qpos)))
         return {"reward_distance": -distance, "reward_ctrl": -self.ctrl_cost_weight * ctrl}
 
     def reset(
@@ -322,7 +346,7 @@ class Arm7Env(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
                     "pass options['goal'] as well"
                 )
             self._goal = sampled
-        self.data.ctrl[:] = self.data.qpos
+        self.data.ctrl[:] = (self.data.qpos - self._target_offset) / self._target_scale  # q* = q
         self.data.mocap_pos[self._goal_mocap] = self._goal
         mujoco.mj_forward(self.model, self.data)
         return self._get_obs()

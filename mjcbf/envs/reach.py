@@ -11,8 +11,15 @@ centre at (ρ_o, θ_o), a reset draws
 so that with the default obstacle (centre (1.3, 0) m, radius 0.2 m) the straight segment from the
 start tip to the goal crosses the obstacle in 73 % of resets, and a shoulder-only swing (the tip's
 arc at the start's radius) in all of them (``crossing_fraction`` over resets with seeds 0-999;
-tests/test_reach.py checks both). The obstacle is fixed for the env's lifetime: a filter is built
-for one set of obstacles.
+tests/test_reach.py checks both).
+
+``mjcbf/TwoLinkArmReach-v0`` keeps its obstacle fixed. ``mjcbf/TwoLinkArmReach-v1``
+(``randomize_obstacle=True``) draws it at every reset, before the start and the goal: centre at
+ρ_o ~ U(0.9, 1.6) m, θ_o ~ U(−π, π), radius δ_o ~ U(0.1, 0.25) m, so that a policy cannot
+memorise it and must read it from the observation. The obstacle is then the model's geom on its
+mocap body, ``env.unwrapped.obstacles == (mjcbf.Geom("obstacle_geom"),)``, which a filter follows
+without a rebuild (its pose and size are read at every call). The straight segment crosses it in
+about 63 % of resets (``crossing_fraction``, tested ≥ 50 %).
 """
 
 from __future__ import annotations
@@ -34,6 +41,8 @@ _RADIUS_SPREAD = 0.2  # [m] start and goal radii within ρ_o ± this
 _START_MARGIN = 0.05  # [m] least distance of a start or goal from the obstacle's surface
 _MAX_SPEED = 1e4  # [rad/s] observation bound on q̇ (as TwoLinkArmEnv)
 _MAX_COORD = 1e3  # [m] observation bound on the obstacle's centre and radius (as TwoLinkArmEnv)
+_RANDOM_DISTANCE = (0.9, 1.6)  # [m] v1: ρ_o of the obstacle's centre, drawn at every reset
+_RANDOM_RADIUS = (0.1, 0.25)  # [m] v1: δ_o, drawn at every reset
 EPISODE_STEPS = 250  # 2.5 s at the 10 ms control period (registered as max_episode_steps)
 
 
@@ -52,9 +61,11 @@ class TwoLinkArmReachEnv(TwoLinkArmEnv):
         gear: Torque scale [N m per unit ctrl].
         frame_skip: Physics steps (1 ms each by default) per control period.
         obstacle_center, obstacle_radius: The keep-out sphere [m]; it must leave room for the
-            start and the goal (refused otherwise).
+            start and the goal (refused otherwise). With ``randomize_obstacle`` they are only
+            the obstacle before the first reset.
         ctrl_cost_weight: c of the control cost.
-        **kwargs: Any other argument of :class:`TwoLinkArmEnv` except ``randomize_obstacle``.
+        randomize_obstacle: Draw the obstacle at every reset (``mjcbf/TwoLinkArmReach-v1``).
+        **kwargs: Any other argument of :class:`TwoLinkArmEnv`.
     """
 
     def __init__(
@@ -64,13 +75,9 @@ class TwoLinkArmReachEnv(TwoLinkArmEnv):
         obstacle_center: tuple[float, float] = (1.3, 0.0),
         obstacle_radius: float = 0.2,
         ctrl_cost_weight: float = 1e-2,
+        randomize_obstacle: bool = False,
         **kwargs: Any,
     ) -> None:
-        if kwargs.get("randomize_obstacle"):
-            raise InvalidParameterError(
-                "TwoLinkArmReachEnv keeps its obstacle fixed (a filter is built for one set of "
-                "obstacles): randomize_obstacle must be False, got True"
-            )
         self.goal = np.zeros(2)
         super().__init__(
             gear=gear,
@@ -78,14 +85,17 @@ class TwoLinkArmReachEnv(TwoLinkArmEnv):
             obstacle_center=obstacle_center,
             obstacle_radius=obstacle_radius,
             ctrl_cost_weight=ctrl_cost_weight,
+            randomize_obstacle=randomize_obstacle,
             **kwargs,
         )
-        self._check_room()
+        self._check_room(float(np.linalg.norm(self.obstacle_center)), self.obstacle_radius)
+        if self.randomize_obstacle:  # the least room the draws can leave
+            self._check_room(_RANDOM_DISTANCE[0], _RANDOM_RADIUS[1])
+            self._check_room(_RANDOM_DISTANCE[1], _RANDOM_RADIUS[1])
 
-    def _check_room(self) -> None:
-        """Refuse an obstacle whose start and goal regions leave the arm's reach or come within
-        0.05 m of the obstacle's surface."""
-        rho_o = float(np.linalg.norm(self.obstacle_center))
+    def _check_room(self, rho_o: float, radius: float) -> None:
+        """Refuse an obstacle (centre ρ_o from the shoulder, radius δ_o [m]) whose start and goal
+        regions leave the arm's reach or come within 0.05 m of the obstacle's surface."""
         reach, inner = self.params.l1 + self.params.l2, abs(self.params.l1 - self.params.l2)
         # the start or goal closest to the centre: least |(ρ, ±Δ) − (ρ_o, 0)| over the ranges
         delta = _ANGLE_SPREAD[0]
@@ -93,11 +103,11 @@ class TwoLinkArmReachEnv(TwoLinkArmEnv):
         closest = float(np.sqrt(rho**2 + rho_o**2 - 2.0 * rho * rho_o * np.cos(delta)))
         largest = closest - _START_MARGIN
         if not (inner < rho_o - _RADIUS_SPREAD and rho_o + _RADIUS_SPREAD < reach) or (
-            self.obstacle_radius >= largest
+            radius >= largest
         ):
             raise InvalidParameterError(
                 f"obstacle centre at {rho_o:.3g} m from the shoulder with radius "
-                f"{self.obstacle_radius:.3g} m leaves no room for the start and the goal: the "
+                f"{radius:.3g} m leaves no room for the start and the goal: the "
                 f"centre's distance must lie in ({inner + _RADIUS_SPREAD:.3g}, "
                 f"{reach - _RADIUS_SPREAD:.3g}) m and the radius below {largest:.3g} m"
             )
@@ -156,10 +166,19 @@ class TwoLinkArmReachEnv(TwoLinkArmEnv):
         rho = rho_o + self.np_random.uniform(-_RADIUS_SPREAD, _RADIUS_SPREAD)
         return rho * np.array([np.cos(theta), np.sin(theta)])
 
+    def _sample_obstacle(self) -> None:
+        """v1: the obstacle drawn (ρ_o, θ_o, δ_o; see the module docstring); v0: the fixed one."""
+        if self.randomize_obstacle:
+            rho_o = self.np_random.uniform(*_RANDOM_DISTANCE)
+            theta_o = self.np_random.uniform(-np.pi, np.pi)
+            self.obstacle_center = rho_o * np.array([np.cos(theta_o), np.sin(theta_o)])
+            self.obstacle_radius = float(self.np_random.uniform(*_RANDOM_RADIUS))
+        self._apply_obstacle()
+
     def reset_model(self) -> Array:
+        self._sample_obstacle()
         start, self.goal = self._sample_tip(-1.0), self._sample_tip(1.0)
         self.reference = self.joint_angles(self.goal)  # drawn as the reference arm
-        self._apply_obstacle()
         self.set_state(self.joint_angles(start), np.zeros(2))
         self._place_reference()
         mujoco.mj_forward(self.model, self.data)
@@ -168,12 +187,13 @@ class TwoLinkArmReachEnv(TwoLinkArmEnv):
 
 def crossing_fraction(env: TwoLinkArmReachEnv, resets: int, seed: int = 0) -> tuple[float, float]:
     """Fractions of ``resets`` resets in which (the straight segment from the start tip to the
-    goal, the start's shoulder-only arc to the goal's angle) passes through the obstacle."""
-    c, r = env.obstacle_center, env.obstacle_radius
+    goal, the start's shoulder-only arc to the goal's angle) passes through the obstacle (the
+    obstacle of that reset)."""
     straight = arc = 0
     s = np.linspace(0.0, 1.0, 201)[:, None]
     for k in range(resets):
         env.reset(seed=seed + k)
+        c, r = env.obstacle_center, env.obstacle_radius
         p0 = env.end_effector()
         line = p0 + s * (env.goal - p0)
         t0, t1 = np.arctan2(p0[1], p0[0]), np.arctan2(env.goal[1], env.goal[0])
