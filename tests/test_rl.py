@@ -228,3 +228,45 @@ def test_missing_stable_baselines3_names_the_extra(
     assert capsys.readouterr().err == (
         "mjcbf: error: mjcbf bench rl needs Stable-Baselines3 and torch: pip install 'mjcbf[rl]'\n"
     )
+
+
+def test_training_on_the_applied_action_stores_u_and_its_log_probability() -> None:
+    """After a rollout with TrainOnApplied, PPO's buffer holds the applied u of every step and
+    log π(u | s) under the policy that collected it; without it, the sampled actions."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+    from mjcbf.bench.applied import TrainOnApplied
+
+    class Applied(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.u: list[np.ndarray] = []
+
+        def _on_step(self) -> bool:
+            self.u.append(np.asarray(self.locals["infos"][0]["cbf"]["action"], np.float32))
+            return True
+
+    for applied in (True, False):
+        env = rl.make_env(filtered=True, env_id="mjcbf/TwoLinkArmReach-v0")
+        model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=1, seed=0)
+        record = Applied()
+        callbacks: list[BaseCallback] = [TrainOnApplied(), record] if applied else [record]
+        # one rollout and no update: what learn() collects before it first trains
+        _, callback = model._setup_learn(256, CallbackList(callbacks))
+        assert model.env is not None
+        model.collect_rollouts(model.env, callback, model.rollout_buffer, 256)
+        buffer = model.rollout_buffer
+        stored = buffer.actions.reshape(256, 2)
+        u = np.stack(record.u)
+        if applied:
+            np.testing.assert_array_equal(stored, u)
+            with torch.no_grad():
+                _, log_prob, _ = model.policy.evaluate_actions(
+                    torch.as_tensor(buffer.observations.reshape(256, -1)), torch.as_tensor(stored)
+                )
+            np.testing.assert_allclose(buffer.log_probs.reshape(256), log_prob.numpy(), rtol=1e-5)
+        else:
+            assert np.any(np.abs(stored) > 1.0)  # the Gaussian's samples, not clipped or filtered
+            assert not np.allclose(stored, u)

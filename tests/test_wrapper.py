@@ -60,6 +60,7 @@ def test_stub_env_receives_the_filtered_action() -> None:
     np.testing.assert_array_equal(env.received[0], wrapped.last_result.u)  # type: ignore[union-attr]
     assert info["cbf"]["active"] and info["cbf"]["correction"] > 0.01
     np.testing.assert_array_equal(info["cbf"]["nominal_action"], nominal)
+    np.testing.assert_array_equal(info["cbf"]["action"], env.received[0])
     assert set(info["cbf"]) >= {
         "h",
         "V",

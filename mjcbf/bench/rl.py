@@ -25,11 +25,12 @@ from all the runs there are.
 results.json:
 
 - ``schema``, ``settings`` (``env_id``, ``timesteps``, ``time_headway_s``, ``alpha_per_s``,
-  ``cost_limit``, ``lagrange_lr``, ``correction_penalty``, ``eval_episodes``, ``eval_seed``,
-  ``ppo``: the PPO hyperparameters, ``control_period_s``, ``physics_steps_per_control_step``,
-  ``episode_steps``), ``machine``, ``code``, ``sittings`` (per sitting: ``date_utc``,
-  ``wall_s``, ``runs_trained``, ``backend``, ``workers``), ``training_s`` (the sum of the runs'
-  wall times), ``missing`` (runs asked for and not there yet);
+  ``cost_limit``, ``lagrange_lr``, ``correction_penalty``, ``train_on``, ``eval_episodes``,
+  ``eval_seed``, ``ppo``: the PPO hyperparameters, ``control_period_s``,
+  ``physics_steps_per_control_step``, ``episode_steps``), ``machine``, ``code``, ``sittings``
+  (per sitting: ``date_utc``, ``wall_s``, ``runs_trained``, ``backend``, ``workers``),
+  ``training_s`` (the sum of the runs' wall times), ``missing`` (runs asked for and not there
+  yet);
 - ``runs``, one per (method, seed), with ``RUN_KEYS``: ``key``, ``method``, ``seed``,
   ``filtered``, ``lagrangian``, ``timesteps`` (env steps trained: whole PPO rollouts), ``wall_s``
   and ``s_per_1k_steps`` (training, PPO updates included), ``violation_steps`` (physics steps with
@@ -175,6 +176,8 @@ class Sweep:
         lagrange_lr: η_λ of PPO-Lagrangian.
         correction_penalty: c of the reward penalty −c ‖u − û‖ [per unit ctrl] of the filtered
             methods in training (0: none).
+        train_on: "proposed" (PPO stores the action it sampled, û) or "applied" (the filtered
+            methods store the u the filter applied, ``mjcbf.bench.applied``).
         eval_episodes: Episodes of each final policy on each of the raw and the filtered env.
         ppo: The hyperparameters.
     """
@@ -186,6 +189,7 @@ class Sweep:
     cost_limit: float = COST_LIMIT
     lagrange_lr: float = LAGRANGE_LR
     correction_penalty: float = 0.0
+    train_on: str = "proposed"
     eval_episodes: int = EVAL_EPISODES
     ppo: PPOSettings = field(default_factory=PPOSettings)
 
@@ -389,6 +393,10 @@ def train(spec: RunSpec, report: Callable[[int], None] | None = None) -> dict[st
         multiplier = LagrangeMultiplier(sweep.cost_limit, sweep.lagrange_lr)
         venv = LagrangianReward(venv, multiplier)
         callbacks.append(DualAscent(venv))
+    if spec.filtered and sweep.train_on == "applied":
+        from mjcbf.bench.applied import TrainOnApplied
+
+        callbacks.append(TrainOnApplied())
     model = PPO("MlpPolicy", venv, seed=spec.seed, device="cpu", verbose=0, **asdict(sweep.ppo))
     start = time.perf_counter()
     model.learn(sweep.timesteps, callback=CallbackList(callbacks))
@@ -524,6 +532,8 @@ def sweep_folder(out: Path | None, force: bool, settings: dict[str, Any]) -> Pat
     kept = out / "settings.json"
     if kept.is_file() and not force:
         old = json.loads(kept.read_text(encoding="utf-8"))
+        defaults = Sweep().record()  # a setting added since: its default is what ran
+        old |= {k: v for k, v in settings.items() if k not in old and v == defaults.get(k)}
         if old != settings:
             differ = sorted(k for k in {*old, *settings} if old.get(k) != settings.get(k))
             raise InvalidParameterError(
@@ -626,6 +636,7 @@ def markdown(results: dict[str, Any]) -> str:
             if s["correction_penalty"]
             else ""
         )
+        + ("; trained on the applied action" if s["train_on"] == "applied" else "")
         + f". {results['machine']['cpu']}: {results['training_s']:.0f} s of training in "
         f"{len(results['sittings'])} sitting(s).",
         "",
@@ -789,6 +800,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="c of the training reward's −c ‖u − û‖ for the filtered methods (0)",
     )
     parser.add_argument(
+        "--train-on",
+        choices=("proposed", "applied"),
+        default="proposed",
+        help="the filtered methods' PPO stores the action it proposed (default) or the one "
+        "the filter applied",
+    )
+    parser.add_argument(
         "--eval-episodes", type=int, default=EVAL_EPISODES, help="per policy and env (5)"
     )
     parser.add_argument(
@@ -848,6 +866,7 @@ def sweep_from(args: argparse.Namespace) -> Sweep:
         cost_limit=args.cost_limit,
         lagrange_lr=args.lagrange_lr,
         correction_penalty=args.correction_penalty,
+        train_on=args.train_on,
         eval_episodes=args.eval_episodes,
         ppo=replace(PPOSettings(), n_steps=args.n_steps),
     )
@@ -919,6 +938,7 @@ def run(args: argparse.Namespace) -> int:
             "cost_limit": sweep.cost_limit,
             "lagrange_lr": sweep.lagrange_lr,
             "correction_penalty": sweep.correction_penalty,
+            "train_on": sweep.train_on,
             "eval_episodes": sweep.eval_episodes,
             "eval_seed": EVAL_SEED,
             "ppo": asdict(sweep.ppo),

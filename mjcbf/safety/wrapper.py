@@ -38,7 +38,8 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
     ``V`` (min over the barriers), ``active``, ``correction``, ``feasible``, ``status``,
     ``slack``, ``nearest``, ``witness`` (its segment: robot point, obstacle point, shape (6,), at
     the state after the step), ``constraint_force`` (``FilterResult.constraint_force``),
-    ``nominal_action``; with the braking shield, ``info["shield"]`` holds
+    ``nominal_action`` and ``action`` (the u applied, in the action's units); with the braking
+    shield, ``info["shield"]`` holds
     its ``weight`` λ and whether the applied u is ``certified``; ``info["cost"]`` is 1.0 if V < 0
     after any physics step of this env step (V recomputed from qpos, Safety-Gymnasium's
     convention), else 0.0, or the env's own cost if that is larger (it never hides a violation
@@ -246,6 +247,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             "witness": self.cbf.nearest_segment(self.data),
             "constraint_force": result.constraint_force,
             "nominal_action": nominal_action,
+            "action": result.u,
         }
         cost = 1.0 if min_V < 0.0 else 0.0
         info: dict[str, Any] = {"cbf": cbf, "cost": cost}
