@@ -123,6 +123,21 @@ def test_a_process_pool_gives_the_run_one_process_gives() -> None:
     assert deterministic(pooled[0]) == deterministic(alone[0])
 
 
+def test_ray_tasks_give_the_run_this_process_gives() -> None:
+    pytest.importorskip("ray")
+    sweep = rl.Sweep(timesteps=64, eval_episodes=1, ppo=rl.PPOSettings(n_steps=64))
+    specs = [rl.RunSpec("ppo-lag", 1, sweep)]
+    kept: list[dict[str, Any]] = []
+    remote = rl.run_all(specs, workers=1, progress=False, backend="ray", on_done=kept.append)
+    alone = rl.run_all(specs, workers=1, progress=False)
+
+    def deterministic(record: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in record.items() if k not in ("wall_s", "s_per_1k_steps")}
+
+    assert kept == remote and remote[0]["key"] == "ppo-lag/seed1"
+    assert deterministic(remote[0]) == deterministic(alone[0])
+
+
 def test_training_log_counts_what_the_infos_say() -> None:
     reported: list[int] = []
     log = rl.TrainingLog(reported.append)
