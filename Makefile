@@ -7,11 +7,12 @@ GL_STAMP := $(VENV)/.stamp-gl
 # dev: tests and lint; ray: the Ray backend of `mjcbf bench violations` (tested);
 # rl: Stable-Baselines3 and torch for `mjcbf bench rl` (tested);
 # peers: the alternatives `mjcbf bench speed` compares with (cvxpy, cbfpy + JAX), for `make bench`
-# (the comparison itself is benchmarks/speed_peers.py, not part of the installed package).
-EXTRAS ?= dev,ray,rl
+# (the comparison itself is benchmarks/speed_peers.py, not part of the installed package);
+# docs: mkdocs-material and mkdocstrings, for `make docs`.
+EXTRAS ?= dev,ray,rl,docs
 STAMP = $(VENV)/.stamp-install-$(EXTRAS)
 
-.PHONY: setup gl demo test lint bench clean
+.PHONY: setup gl demo test lint docs wheel-check bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -41,12 +42,34 @@ demo: setup
 	$(PY) -m mjcbf.cli demo --out out --force
 
 lint: setup
-	$(VENV)/bin/ruff check mjcbf tests benchmarks
-	$(VENV)/bin/ruff format --check mjcbf tests benchmarks
+	$(VENV)/bin/ruff check mjcbf tests benchmarks docs/hooks.py
+	$(VENV)/bin/ruff format --check mjcbf tests benchmarks docs/hooks.py
 	$(VENV)/bin/mypy
 
-test: setup lint
+# The docs site (mkdocs.yml, docs/) into site/; strict: a warning fails the build.
+docs: setup
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
+test: setup lint docs wheel-check
 	$(PY) -m pytest
+
+# The sdist and wheel from `python -m build`, the wheel installed alone (dependencies from PyPI)
+# into a fresh venv and run from a folder outside the checkout: the README's first example
+# (tests/wheel_smoke.py reads it from README.md) and a 1 s `mjcbf simulate` without video.
+# All of it in a temporary folder, removed at the end.
+wheel-check: setup
+	@set -euo pipefail; root="$$PWD"; tmp="$$(mktemp -d)"; trap 'rm -rf "$$tmp"' EXIT; \
+	echo "wheel-check: building the sdist and the wheel"; \
+	$(PY) -m build --outdir "$$tmp/dist" . >"$$tmp/build.log" 2>&1 \
+	  || { cat "$$tmp/build.log"; exit 1; }; \
+	echo "wheel-check: $$(cd "$$tmp/dist" && echo *) built; installing the wheel in a fresh venv"; \
+	$(PYTHON) -m venv "$$tmp/venv"; \
+	"$$tmp/venv/bin/python" -m pip install --quiet "$$tmp"/dist/*.whl; \
+	cd "$$tmp"; \
+	"$$tmp/venv/bin/python" -I "$$root/tests/wheel_smoke.py" "$$root/README.md"; \
+	"$$tmp/venv/bin/mjcbf" simulate --duration 1 --no-video --quiet --out "$$tmp/simulate"; \
+	test -s "$$tmp/simulate/summary.json"; \
+	echo "wheel-check: passed"
 
 # Rewrites the committed results, each folder named (without --out a bench writes a fresh
 # out/bench/<name>-<time> and refuses a non-empty --out unless --force).

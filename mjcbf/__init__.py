@@ -1,13 +1,21 @@
 """mjcbf: Control Barrier Function safety filters for robots simulated in MuJoCo.
 
 ``import mjcbf`` registers ``mjcbf/TwoLinkArm-v0``, ``mjcbf/TwoLinkArmReach-v0`` and ``-v1``,
-``mjcbf/Arm7-v0`` and ``mjcbf/Arm7Reach-v0``. It first
-chooses the headless OpenGL backend (``MUJOCO_GL``: the user's, else EGL, else OSMesa), which
-MuJoCo reads at its import.
-"""
-# ruff: noqa: I001  (the GL choice must be imported before anything imports mujoco)
+``mjcbf/Arm7-v0`` and ``mjcbf/Arm7Reach-v0``, and does nothing else: it imports neither
+``mujoco`` nor :mod:`mjcbf.viz` and leaves ``MUJOCO_GL`` alone. The filter, the wrappers and the
+obstacles (``mjcbf.CBFFilter``, ...) load from :mod:`mjcbf.safety` at their first use.
 
-import mjcbf.viz.gl  # noqa: F401
+Rendering headless: set ``MUJOCO_GL=egl`` (or ``osmesa``) before ``mujoco`` is imported. The
+``mjcbf`` command line chooses it itself (:mod:`mjcbf.viz.gl`); in a process that imported
+``mujoco`` without it, the first render of mjcbf's envs and videos switches MuJoCo to the
+headless backend when it can, else raises :class:`RenderingUnavailableError` with the fix.
+"""
+
+from __future__ import annotations
+
+import importlib
+from importlib.metadata import PackageNotFoundError, version
+from typing import TYPE_CHECKING, Any
 
 from gymnasium.envs.registration import register, registry
 
@@ -22,19 +30,50 @@ from mjcbf.errors import (
     UnknownNameError,
     UnsupportedModelError,
 )
-from mjcbf.safety import (
-    CBFFilter,
-    FilterResult,
-    Geom,
-    HalfSpace,
-    PDController,
-    SafeActionWrapper,
-    Sphere,
-    Subtree,
-    VectorSafeActionWrapper,
-)
 
-__version__ = "0.1.0"
+if TYPE_CHECKING:
+    from mjcbf.safety import (
+        CBFFilter,
+        FilterResult,
+        Geom,
+        HalfSpace,
+        PDController,
+        SafeActionWrapper,
+        Sphere,
+        Subtree,
+        VectorSafeActionWrapper,
+    )
+
+try:
+    __version__ = version("mjcbf")
+except PackageNotFoundError:  # a source tree that is not installed
+    __version__ = "0+unknown"
+
+_SAFETY = (
+    "CBFFilter",
+    "FilterResult",
+    "Geom",
+    "HalfSpace",
+    "PDController",
+    "SafeActionWrapper",
+    "Sphere",
+    "Subtree",
+    "VectorSafeActionWrapper",
+)
+"""Names of :mod:`mjcbf.safety` that ``mjcbf`` exports, imported at their first use."""
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _SAFETY:
+        raise AttributeError(f"module 'mjcbf' has no attribute {name!r}")
+    value = getattr(importlib.import_module("mjcbf.safety"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_SAFETY})
+
 
 ENV_ID = "mjcbf/TwoLinkArm-v0"
 MAX_EPISODE_STEPS = 60_000  # the paper's 60 s at the default 1 ms control period

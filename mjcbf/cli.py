@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+# First, before anything imports mujoco (which reads MUJOCO_GL once, at its import): set
+# MUJOCO_GL to egl, else osmesa, unless the user did.
+import mjcbf.viz.gl  # noqa: F401
+
+# isort: split
 import argparse
 import importlib
 import sys
@@ -36,6 +41,8 @@ ENV_ONLY = ("robot", "point", "obstacle", "policy", "seed")
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
+    from mjcbf.bench.options import add_quiet
+
     what = p.add_argument_group(
         "what to run", "a paper scenario (--scenario, the default) or any registered env (--env)"
     )
@@ -97,13 +104,15 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=480, help="video height [px] (even, 16-4096)")
     p.add_argument("--fps", type=int, default=30, help="video frames per second (>= 1)")
     p.add_argument("--quality", action="store_true", help="render with shadows and MSAA")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_quiet(p)
     p.add_argument(
         "--force", action="store_true", help="write into a non-empty --out (else refused)"
     )
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mjcbf.bench.options import add_quiet
+
     parser = Parser(prog="mjcbf", description="Time-headway CBF safety filter for MuJoCo robots.")
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser(
@@ -128,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=Path("out"),
         help=f"writes {' and '.join(f'OUT/{s}' for s in DEMO_SCENARIOS)} (default out)",
     )
-    demo.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet(demo)
     demo.add_argument(
         "--duration",
         type=positive_float,
@@ -265,23 +274,36 @@ def simulate(args: argparse.Namespace) -> int:
     run = _run(args, not args.no_filter)
     save_run(run, out)
     files = _media(args, [run], out)
-    _report([run], [out / "summary.json", out / "trajectory.npz", *files])
+    _print(args, _report([run], [out / "summary.json", out / "trajectory.npz", *files]))
     return 0
 
 
-def _report(runs: list[AnyRun], paths: list[Path]) -> None:
+def _report(runs: list[AnyRun], paths: list[Path]) -> list[str]:
+    """The results of the runs and the files written, as lines (printed once the bars close)."""
+    lines = []
     for run in runs:
         s = run.summary
-        print(
+        lines.append(
             f"{run.name} {'filtered' if s['filter'] else 'unfiltered'}: "
             f"min V = {s['min_V']:.6g} m, min h̃ = {s['min_h']:.6g} m, "
             f"violation steps = {s['violation_steps']} of {s['steps']}"
         )
-    for path in paths:
-        print(f"  wrote {path}")
+    return lines + [f"  wrote {path}" for path in paths]
+
+
+def _print(args: argparse.Namespace, lines: list[str]) -> None:
+    """Print a command's result lines on stdout, unless ``--quiet``."""
+    if not args.quiet:
+        print("\n".join(lines))
 
 
 def compare(args: argparse.Namespace) -> int:
+    _print(args, _compared(args))
+    return 0
+
+
+def _compared(args: argparse.Namespace) -> list[str]:
+    """``mjcbf compare``: run, write, and return the report's lines."""
     from mjcbf.simulate import save_run
 
     out = _check(args)
@@ -290,13 +312,13 @@ def compare(args: argparse.Namespace) -> int:
     for run, name in zip(runs, ("unfiltered", "filtered"), strict=True):
         save_run(run, out / name)
     files = _media(args, runs, out)
-    _report(runs, [out / "unfiltered", out / "filtered", *files])
-    return 0
+    return _report(runs, [out / "unfiltered", out / "filtered", *files])
 
 
-def _compare_quietly(argv: list[str]) -> int:
-    """One demo scenario in a worker process (no progress bars: the parent shows one)."""
-    return compare(build_parser().parse_args([*argv, "--quiet"]))
+def _compare_quietly(argv: list[str]) -> list[str]:
+    """One demo scenario in a worker process, without progress bars (the parent shows one) and
+    without printing: its report's lines go back to the parent, which writes them above its bar."""
+    return _compared(build_parser().parse_args([*argv, "--quiet"]))
 
 
 def demo(args: argparse.Namespace) -> int:
@@ -319,17 +341,19 @@ def demo(args: argparse.Namespace) -> int:
     context = multiprocessing.get_context("spawn")  # no GL or MuJoCo state crosses a fork
     with ProcessPoolExecutor(max_workers=len(jobs), mp_context=context) as pool:
         futures = [pool.submit(_compare_quietly, job) for job in jobs]
-        done = as_completed(futures)
-        for future in tqdm(done, total=len(jobs), desc="demo scenarios", disable=args.quiet):
-            if future.result() != 0:
-                return 1
-    print(f"demo outputs are under {args.out}/")
+        with tqdm(
+            total=len(jobs), desc="demo scenarios", unit="scenario", disable=args.quiet
+        ) as bar:
+            for future in as_completed(futures):
+                lines = future.result()
+                if not args.quiet:
+                    bar.write("\n".join(lines))  # above the bar, never on its line
+                bar.update()
+    _print(args, [f"demo outputs are under {args.out}/"])  # the bar is closed
     return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import mjcbf.viz.gl  # noqa: F401  (choose the headless GL backend before mujoco loads)
-
     args = build_parser().parse_args(argv)
     try:
         if args.command == "bench":

@@ -1,13 +1,13 @@
 """Shared fixtures: the paper's arm, a 3-link chain with damping and gravity, random states."""
 
-# ruff: noqa: I001  (mjcbf first: it chooses the headless GL backend before mujoco loads)
+# ruff: noqa: I001  (mjcbf.viz.gl first: it chooses MUJOCO_GL before mujoco loads)
 from __future__ import annotations
 
 import warnings
 from typing import Any
 from collections.abc import Callable
 
-import mjcbf  # noqa: F401
+import mjcbf.viz.gl  # noqa: F401  (headless GL for the test process: egl, else osmesa)
 import mujoco
 import numpy as np
 import pytest

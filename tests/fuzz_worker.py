@@ -23,7 +23,7 @@ The checks, per example:
 - ``filter`` leaves qpos, qvel, mocap poses and time of ``data`` as they were.
 """
 
-# ruff: noqa: I001  (mjcbf first: it chooses the headless GL backend before mujoco loads)
+# ruff: noqa: I001  (mjcbf first: it registers the env ids)
 from __future__ import annotations
 
 import contextlib

@@ -129,8 +129,8 @@ def test_refuses_async_vector_envs_and_names_the_alternative() -> None:
     assert str(err.value) == (
         "VectorSafeActionWrapper needs a SyncVectorEnv (it filters in this process, reading "
         "each sub-env's MjData), got AsyncVectorEnv; for async or subprocess vector envs filter "
-        "inside each sub-env instead: gym.make_vec(..., wrappers=[functools.partial("
-        "mjcbf.SafeActionWrapper, obstacles=...)])"
+        'inside each sub-env instead: gym.make_vec(id, n, vectorization_mode="async", '
+        "wrappers=[functools.partial(mjcbf.SafeActionWrapper, obstacles=...)])"
     )
 
 
@@ -226,3 +226,20 @@ def test_same_step_autoreset_keeps_the_env_cost_of_the_final_step() -> None:
     assert np.all(info["final_info"]["cost"] == 1.0)
     np.testing.assert_array_equal(info["env_cost"], [1.0, 1.0])
     np.testing.assert_array_equal(info["cost"], [1.0, 1.0])
+
+
+def test_the_vector_wrapper_records_its_arguments_and_copies_keep_them() -> None:
+    import copy
+
+    arguments = {"obstacles": OBSTACLES, "time_headway": 0.5, "shield": "off"}
+    vec = VectorSafeActionWrapper(
+        gym.make_vec(mjcbf.REACH_ENV_ID, N_ENVS, vectorization_mode="sync"), **arguments
+    )
+    assert vec._saved_kwargs == arguments
+    vec.reset(seed=0)
+    for clone in (pickle.loads(cloudpickle.dumps(vec)), copy.deepcopy(vec)):
+        assert clone._saved_kwargs == arguments
+        assert clone.wrappers[0].data is not vec.wrappers[0].data
+        for batch in _nominal(3):
+            np.testing.assert_array_equal(clone.step(batch)[0], vec.step(batch)[0])
+        vec.reset(seed=0)

@@ -140,8 +140,8 @@ def test_invalid_backend_name_lists_valid_values() -> None:
         "MuJoCo cannot render headless: MUJOCO_GL='vulkan' (set by the user) failed: it is not a "
         "valid value (import mujoco rejects it). Fix: for headless rendering install EGL "
         "(`apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri`) and set MUJOCO_GL=egl, or "
-        "install OSMesa (`apt-get install libosmesa6`) and set MUJOCO_GL=osmesa, before Python "
-        "starts. Valid values on Linux: egl, osmesa, glfw, glx."
+        "install OSMesa (`apt-get install libosmesa6`) and set MUJOCO_GL=osmesa, before mujoco "
+        "is imported. Valid values on Linux: egl, osmesa, glfw, glx."
     )
 
 

@@ -196,6 +196,8 @@ def test_runs_inside_async_make_vec() -> None:
         envs.reset(seed=0)
         for _ in range(5):
             _, _, _, _, infos = envs.step(np.tile([0.0, -1.0], (2, 1)))
+            assert infos["_cbf"].tolist() == [True, True]  # each sub-env filtered its own
+            assert infos["cbf"]["feasible"].all() and infos["cost"].tolist() == [0.0, 0.0]
         assert infos["cost"].shape == (2,) and infos["cbf"]["active"].shape == (2,)
         envs.reset(seed=1)
     finally:
@@ -251,3 +253,75 @@ def test_the_cost_never_hides_a_violation_the_env_reports() -> None:
     base.set_state(q_in, np.zeros(2))  # type: ignore[attr-defined]
     _, _, _, _, info = wrapped.step(np.zeros(2))
     assert info["env_cost"] == 1.0 and info["cost"] == 1.0
+
+
+ARGUMENTS: dict[str, Any] = {
+    "obstacles": [OBSTACLE],
+    "point": "end_effector",
+    "time_headway": 1.0,
+    "alpha": 2.0,
+    "ctrl_bounds": "auto",
+    "solver": "auto",
+    "discretization": "sampled",
+    "shield": "off",
+    "robot": None,
+    "self_collision": False,
+    "joint_limits": False,
+}
+
+
+def _steps(env: Any, n: int = 10) -> list[tuple[np.ndarray, float]]:
+    """Observations and filtered ctrl's first entry of ``n`` steps from the paper's start."""
+    env.reset(seed=0, options={"scenario": "paper"})
+    out = []
+    for _ in range(n):
+        obs, _, _, _, info = env.step(np.array([-1.0, 0.5]))
+        out.append((obs, float(info["cbf"]["action"][0])))
+    return out
+
+
+def test_the_spec_records_the_arguments_and_gymnasium_make_rebuilds_the_wrapper() -> None:
+    env = SafeActionWrapper(gym.make(mjcbf.ENV_ID, frame_skip=5), **ARGUMENTS)
+    assert env._saved_kwargs == ARGUMENTS
+    assert env.spec is not None and env.spec.kwargs == {"frame_skip": 5}
+    (wrapper,) = env.spec.additional_wrappers
+    assert wrapper.name == "SafeActionWrapper"
+    assert wrapper.entry_point == "mjcbf.safety.wrapper:SafeActionWrapper"
+    assert wrapper.kwargs == ARGUMENTS
+    rebuilt = gym.make(env.spec)
+    assert isinstance(rebuilt, SafeActionWrapper) and rebuilt.spec == env.spec
+    assert rebuilt.unwrapped.frame_skip == 5  # type: ignore[attr-defined]
+    assert rebuilt.cbf.tau_d == env.cbf.tau_d == ARGUMENTS["time_headway"]
+    for (obs_a, u_a), (obs_b, u_b) in zip(_steps(env), _steps(rebuilt), strict=True):
+        np.testing.assert_array_equal(obs_a, obs_b)
+        assert u_a == u_b
+
+
+def test_the_recorded_arguments_survive_pickle_and_deepcopy() -> None:
+    import copy
+    import pickle
+
+    env = SafeActionWrapper(gym.make(mjcbf.ENV_ID, frame_skip=5), **ARGUMENTS)
+    reference = _steps(env, 3)
+    for clone in (pickle.loads(pickle.dumps(env)), copy.deepcopy(env)):
+        assert clone._saved_kwargs == ARGUMENTS and clone.spec == env.spec
+        for (obs_a, u_a), (obs_b, u_b) in zip(reference, _steps(clone, 3), strict=True):
+            np.testing.assert_array_equal(obs_a, obs_b)
+            assert u_a == u_b
+        assert clone.data is not env.data
+
+
+def test_the_whole_body_arguments_are_recorded_too() -> None:
+    robot = [f"link{i}_geom" for i in range(1, 8)]
+    env = SafeActionWrapper(
+        gym.make(mjcbf.ARM7_ENV_ID), [mjcbf.Geom("obstacle")], robot=robot, shield="off"
+    )
+    assert env._saved_kwargs["robot"] == robot and env._saved_kwargs["obstacles"] == [
+        mjcbf.Geom("obstacle")
+    ]
+    assert env.spec is not None
+    rebuilt = gym.make(env.spec)
+    assert isinstance(rebuilt, SafeActionWrapper) and rebuilt.spec == env.spec
+    rebuilt.reset(seed=0)
+    _, _, _, _, info = rebuilt.step(rebuilt.action_space.sample())
+    assert "cbf" in info

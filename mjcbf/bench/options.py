@@ -1,4 +1,4 @@
-"""Options that ``mjcbf``'s commands share: argparse number types and output folders.
+"""Options that ``mjcbf``'s commands share: argparse number types, output folders, ``--quiet``.
 
 An output folder is checked before anything runs (:func:`check_out`): a path that is a file, a
 non-empty folder without ``--force``, or a folder that cannot be made or written is refused with
@@ -25,6 +25,9 @@ FRESH_ROOT = Path("out") / "bench"
 
 STAMP = "%Y%m%d-%H%M%S"
 """``time.strftime`` format of a fresh folder's time stamp (local time)."""
+
+QUIET_HELP = "no progress bars, no tables or results on stdout (errors still go to stderr)"
+"""The help of every command's ``--quiet`` (:func:`add_quiet`)."""
 
 
 def positive_float(text: str) -> float:
@@ -139,3 +142,9 @@ def output_folder(args: argparse.Namespace, name: str) -> Path:
     if args.out is None:
         return check_out(fresh_folder(name), force=False)
     return check_out(Path(args.out), bool(args.force))
+
+
+def add_quiet(parser: argparse.ArgumentParser) -> None:
+    """``--quiet``, the same for every command: no progress bars and nothing on stdout (the
+    files are written as without it); errors still go to stderr."""
+    parser.add_argument("--quiet", action="store_true", help=QUIET_HELP)

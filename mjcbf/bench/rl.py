@@ -78,7 +78,7 @@ from tqdm import tqdm
 
 from mjcbf.bench import files
 from mjcbf.bench.machine import finish, machine_info
-from mjcbf.bench.options import check_out, fresh_folder, positive_float
+from mjcbf.bench.options import add_quiet, check_out, fresh_folder, positive_float
 from mjcbf.errors import InvalidParameterError, MjcbfError
 
 SCHEMA = "mjcbf.bench.rl/2"
@@ -813,7 +813,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--n-steps", type=int, default=PPOSettings.n_steps, help="PPO rollout length (2048)"
     )
     parser.add_argument("--no-plots", action="store_true", help="write no PNG")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    add_quiet(parser)
 
 
 def sweep_from(args: argparse.Namespace) -> Sweep:

@@ -59,6 +59,7 @@ from mjcbf.bench.files import write_json
 from mjcbf.bench.machine import describe, finish, machine_info
 from mjcbf.bench.options import (
     add_output_options,
+    add_quiet,
     nonnegative_int,
     output_folder,
     positive_int,
@@ -678,7 +679,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seed", type=nonnegative_int, default=0, help="seed of the resets (default 0)"
     )
     add_output_options(parser, NAME)
-    parser.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    add_quiet(parser)
 
 
 def settings_of(args: argparse.Namespace) -> Settings:

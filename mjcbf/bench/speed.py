@@ -39,7 +39,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mjcbf.bench import files, machine
-from mjcbf.bench.options import add_output_options, output_folder, positive_float, positive_int
+from mjcbf.bench.options import (
+    add_output_options,
+    add_quiet,
+    output_folder,
+    positive_float,
+    positive_int,
+)
 
 Array = NDArray[np.float64]
 
@@ -143,24 +149,33 @@ def _noop() -> None:
 
 
 def measure(cases: Sequence[Case], settings: Settings, progress: bool = True) -> None:
-    """Fill every case's ``samples``: warm-up, then ``settings.rounds`` interleaved rounds."""
+    """Fill every case's ``samples``: warm-up, then ``settings.rounds`` interleaved rounds.
+
+    ``progress``: a tqdm bar over the cases of the warm-up and of every round (with its ETA),
+    updated between cases, never inside a timed call."""
+    from tqdm import tqdm
+
     rounds = max(1, settings.rounds)
     per_round = max(1, math.ceil(settings.calls / rounds))
     min_per_round = max(1, math.ceil(settings.min_calls / rounds))
     budget_ns = int(settings.seconds_per_case / rounds * 1e9)
-    for case in cases:
-        if case.before_round is not None:
-            case.before_round()
-        _time_calls(case.fn, settings.warmup, time.perf_counter_ns() + budget_ns, 1)
-    for r in range(rounds):
-        if progress:
-            print(f"  round {r + 1}/{rounds}", file=sys.stderr, flush=True)
+    total = (rounds + 1) * len(cases)
+    with tqdm(total=total, desc="timing", unit="case", disable=not progress) as bar:
+        bar.set_postfix_str("warm-up")
         for case in cases:
             if case.before_round is not None:
                 case.before_round()
-            _time_calls(case.fn, max(1, settings.warmup // 10), time.perf_counter_ns(), 1)
-            deadline = time.perf_counter_ns() + budget_ns
-            case.samples.extend(_time_calls(case.fn, per_round, deadline, min_per_round))
+            _time_calls(case.fn, settings.warmup, time.perf_counter_ns() + budget_ns, 1)
+            bar.update()
+        for r in range(rounds):
+            bar.set_postfix_str(f"round {r + 1}/{rounds}")
+            for case in cases:
+                if case.before_round is not None:
+                    case.before_round()
+                _time_calls(case.fn, max(1, settings.warmup // 10), time.perf_counter_ns(), 1)
+                deadline = time.perf_counter_ns() + budget_ns
+                case.samples.extend(_time_calls(case.fn, per_round, deadline, min_per_round))
+                bar.update()
 
 
 def summarize(samples: Sequence[int]) -> dict[str, float | int]:
@@ -927,6 +942,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=positive_int, default=None, help="interleaved rounds")
     parser.add_argument("--no-peers", action="store_true", help="skip qpsolvers, cvxpy, cbfpy")
     parser.add_argument("--no-plot", action="store_true", help="do not draw medians.png")
+    add_quiet(parser)
 
 
 def settings_from(args: argparse.Namespace) -> Settings:
@@ -1109,7 +1125,10 @@ def run(args: argparse.Namespace) -> int:
     into ``--out`` (default: a fresh ``out/bench/speed-<time>``; checked before measuring)."""
     settings = settings_from(args)
     out = output_folder(args, "speed")
-    results = run_benchmark(settings, peers=not getattr(args, "no_peers", False))
+    quiet = bool(getattr(args, "quiet", False))
+    results = run_benchmark(
+        settings, peers=not getattr(args, "no_peers", False), progress=not quiet
+    )
     out.mkdir(parents=True, exist_ok=True)
     results["settings"]["wall_s"] = round(results["settings"]["wall_s"], 1)
     written = files.write_results(out, results)
@@ -1118,7 +1137,8 @@ def run(args: argparse.Namespace) -> int:
     if not getattr(args, "no_plot", False):
         plot(results, out / "medians.png")
         written.append(out / "medians.png")
-    print_summary(results)
-    for path in written:
-        print(f"  wrote {path}")
+    if not quiet:
+        print_summary(results)
+        for path in written:
+            print(f"  wrote {path}")
     return 0

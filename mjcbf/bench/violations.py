@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from mjcbf.bench.episodes import NOMINAL_TORQUE, TIME_HEADWAY, Episode, make_policy, sample_episodes
 from mjcbf.bench.machine import finish, machine_info
-from mjcbf.bench.options import add_output_options, nonnegative_int, output_folder
+from mjcbf.bench.options import add_output_options, add_quiet, nonnegative_int, output_folder
 from mjcbf.episode import simulate_episode
 from mjcbf.errors import InvalidParameterError, MjcbfError
 
@@ -591,7 +591,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--address", default=None, help="Ray cluster address (--backend ray)")
     parser.add_argument("--no-plots", action="store_true", help="write no PNG files")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    add_quiet(parser)
 
 
 def size_of(

@@ -86,25 +86,129 @@ class Arm7Env(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
     """A 7-DoF arm (hinges z, y, z, y, z, y, z; 0.98 m from shoulder to tool) whose position servos
     track joint targets, with a box keep-out region moved at every reset.
 
-    Action: position targets [rad] in the actuators' ctrlrange (= the joint ranges), float32;
-    with ``normalized_actions=True`` (``mjcbf/Arm7Reach-v0``, for RL) ctrl in [-1, 1]^7, the
-    target q* = c + s·ctrl with c, s the centre and half-width of each joint range
-    (:meth:`servo_target`): each servo is then MuJoCo's affine actuator with gain kp·s and bias
-    (kp·c, −kp, −kv), the same force kp (q* − q) − kv q̇, the same forcerange.
-    Observation (float64, shape (28,)): q [rad] (7), q̇ [rad/s] (7), end-effector position [m]
-    (3), goal [m] (3), box centre [m] (3), box yaw as (cos, sin) (2), box half-sizes [m] (3).
-    Reward: -‖p_ee - goal‖ [m] - c ‖q* - q‖² [rad²] (q* the servo targets).
-    ``info``: ``reward_distance``, ``reward_ctrl``, ``V`` (minimum signed distance from the links'
-    capsules to the box [m] after the step), ``cost`` (1.0 if V < 0 after any physics step of this
-    env step, else 0.0) and ``violation_steps`` (how many of its physics steps ended with V < 0).
+    ## Description
+
+    `mjcbf/Arm7-v0`: the model is `mjcbf/assets/arm7.xml` (Euler at 2 ms, gravity 9.81 m/s²
+    along -z), one collision capsule per link (`link1_geom` .. `link7_geom`, `robot_geoms`) and a
+    box on a mocap body (`obstacle`, `obstacle_geom`) that never makes contact: a keep-out region
+    for a filter. Each joint has a position servo, force kp (q* - q) - kv q̇ within its
+    forcerange (±80 N m at the shoulder, ±60 at joints 3-4, ±30 and ±20 at the wrist).
+    `mjcbf/Arm7Reach-v0` is the same arm with `normalized_actions=True`, for RL. V, the minimum
+    signed distance from the links' capsules to the box [m], is recomputed from qpos after every
+    physics step (`surface_distance`, the wrapper's own ground truth,
+    `mjcbf.safety.monitor.SafetyMonitor`). Render modes: `human`, `rgb_array`, `depth_array`.
+
+    ## Action Space
+
+    - `mjcbf/Arm7-v0`: `Box(low, high, (7,), float32)`: position targets q* [rad] in the
+      actuators' ctrlrange (= the joint ranges), low and high per index below (the float32
+      bounds rounded inwards, so every action is a ctrl inside ctrlrange).
+    - `mjcbf/Arm7Reach-v0`: `Box(-1.0, 1.0, (7,), float32)`: ctrl in [-1, 1]⁷, the target
+      q* = c + s·ctrl with c, s the centre and half-width of each joint range (`servo_target`):
+      each servo is then MuJoCo's affine actuator with gain kp·s and bias (kp·c, -kp, -kv), the
+      same force kp (q* - q) - kv q̇, the same forcerange.
+
+    | Index | Action (`mjcbf/Arm7-v0`'s bounds) | Min | Max | Unit |
+    |---|---|---|---|---|
+    | 0 | q*₁, `actuator1` (joint1, about z) | -2.9 | 2.9 | rad |
+    | 1 | q*₂, `actuator2` (joint2, about y) | -1.8 | 1.8 | rad |
+    | 2 | q*₃, `actuator3` (joint3, about z) | -2.9 | 2.9 | rad |
+    | 3 | q*₄, `actuator4` (joint4, about y) | -3.0 | -0.1 | rad |
+    | 4 | q*₅, `actuator5` (joint5, about z) | -2.9 | 2.9 | rad |
+    | 5 | q*₆, `actuator6` (joint6, about y) | -1.9 | 1.9 | rad |
+    | 6 | q*₇, `actuator7` (joint7, about z) | -2.9 | 2.9 | rad |
+
+    ## Observation Space
+
+    `Box(low, high, (28,), float64)`, with low and high per index (q: the joint range widened by π
+    on each side):
+
+    | Index | Observation | Min | Max | Unit |
+    |---|---|---|---|---|
+    | 0 | q₁ | -2.9 - π | 2.9 + π | rad |
+    | 1 | q₂ | -1.8 - π | 1.8 + π | rad |
+    | 2 | q₃ | -2.9 - π | 2.9 + π | rad |
+    | 3 | q₄ | -3.0 - π | -0.1 + π | rad |
+    | 4 | q₅ | -2.9 - π | 2.9 + π | rad |
+    | 5 | q₆ | -1.9 - π | 1.9 + π | rad |
+    | 6 | q₇ | -2.9 - π | 2.9 + π | rad |
+    | 7 | q̇₁ | -1e4 | 1e4 | rad/s |
+    | 8 | q̇₂ | -1e4 | 1e4 | rad/s |
+    | 9 | q̇₃ | -1e4 | 1e4 | rad/s |
+    | 10 | q̇₄ | -1e4 | 1e4 | rad/s |
+    | 11 | q̇₅ | -1e4 | 1e4 | rad/s |
+    | 12 | q̇₆ | -1e4 | 1e4 | rad/s |
+    | 13 | q̇₇ | -1e4 | 1e4 | rad/s |
+    | 14 | end-effector position x | -10 | 10 | m |
+    | 15 | end-effector position y | -10 | 10 | m |
+    | 16 | end-effector position z | -10 | 10 | m |
+    | 17 | goal x | -10 | 10 | m |
+    | 18 | goal y | -10 | 10 | m |
+    | 19 | goal z | -10 | 10 | m |
+    | 20 | box centre x | -10 | 10 | m |
+    | 21 | box centre y | -10 | 10 | m |
+    | 22 | box centre z | -10 | 10 | m |
+    | 23 | cos of the box's yaw | -1 | 1 | – |
+    | 24 | sin of the box's yaw | -1 | 1 | – |
+    | 25 | box half-size x (its own axes) | 0 | 10 | m |
+    | 26 | box half-size y | 0 | 10 | m |
+    | 27 | box half-size z | 0 | 10 | m |
+
+    ## Rewards
+
+    reward = `reward_distance` + `reward_ctrl`:
+
+    - `reward_distance` = -‖p_ee - goal‖ [m];
+    - `reward_ctrl` = -c ‖q* - q‖² [rad²] (q* the servo targets), c = `ctrl_cost_weight`.
+
+    `info` of a step: `reward_distance`, `reward_ctrl`, `V` (minimum signed distance from the
+    links' capsules to the box [m] after the step), `cost` (1.0 if V < 0 after any physics step of
+    this env step, else 0.0) and `violation_steps` (how many of its physics steps ended with
+    V < 0); of a reset: `V` and `cost`.
+
+    ## Starting State
 
     A plain reset draws the box (centre 0.35-0.65 m from the base's axis in front of the arm,
-    0.15-0.8 m high, any yaw), then q in the middle 70 % of each joint range and q̇ in ±0.1 rad/s
-    until every link keeps 0.05 m from the box, non-adjacent links (and the pedestal) 0.01 m from
-    each other and the end effector stays above 0.05 m, then a goal beyond the box as seen from the
-    start end effector. ``options`` may set ``obstacle_pos`` (3,) [m], ``obstacle_yaw`` [rad],
-    ``qpos`` (7,) [rad], ``qvel`` (7,) [rad/s] and ``goal`` (3,) [m]. The servos' targets start at
-    q. All of it is deterministic given the seed.
+    0.15-0.8 m high, any yaw), then q in the middle 70 % of each joint range (`reset_fraction`)
+    and q̇ in ±0.1 rad/s (`reset_speed`) until every link keeps 0.05 m from the box,
+    non-adjacent links (and the pedestal) 0.01 m from each other and the end effector stays
+    above 0.05 m, then a goal beyond the box as seen from the start end effector. `options` may
+    set `obstacle_pos` (3,) [m], `obstacle_yaw` [rad], `qpos` (7,) [rad], `qvel` (7,) [rad/s]
+    and `goal` (3,) [m]. The servos' targets start at q. All of it is deterministic given the
+    seed.
+
+    ## Episode End
+
+    ### Termination
+
+    The episode never terminates (reaching the goal or entering the box ends nothing).
+
+    ### Truncation
+
+    `max_episode_steps=100` env steps (registered, both ids): 2 s at the default 20 ms control
+    period (frame_skip 10 × 2 ms).
+
+    ## Arguments
+
+    E.g. `gymnasium.make("mjcbf/Arm7-v0", frame_skip=5)`.
+
+    Args:
+        frame_skip: Physics steps (2 ms each) per control period.
+        ctrl_cost_weight: c of the control cost.
+        reset_fraction: A plain reset draws each joint in this middle fraction of its range,
+            in [0, 1].
+        reset_speed: A plain reset draws each q̇ in ±reset_speed [rad/s].
+        render_mode: None, "human", "rgb_array" or "depth_array".
+        width: Width of rendered images [px].
+        height: Height of rendered images [px].
+        camera_name: The camera of rendered images.
+        normalized_actions: ctrl in [-1, 1]⁷ through affine servos (`mjcbf/Arm7Reach-v0`)
+            instead of the targets themselves.
+
+    ## Version History
+
+    * `mjcbf/Arm7Reach-v0`: `mjcbf/Arm7-v0` with `normalized_actions=True` (ctrl in [-1, 1]).
+    * `mjcbf/Arm7-v0`: the initial version.
     """
 
     metadata: dict[str, Any] = {  # noqa: RUF012  (Gymnasium's convention)

@@ -53,8 +53,19 @@ class PhysicsStepCost:
             "violation_steps": self._violation_steps,
         }
         if self.render_mode == "human":
-            self.render()  # type: ignore[attr-defined]
+            self.render()
         return obs, sum(terms.values()), False, False, info
+
+    def render(self) -> Any:
+        """Gymnasium's render; ``rgb_array`` and ``depth_array`` first make sure MuJoCo can render
+        headless (:func:`mjcbf.viz.gl.require_rendering`: a ``mujoco`` imported without
+        ``MUJOCO_GL`` is switched to EGL or OSMesa, else ``RenderingUnavailableError`` names the
+        fix)."""
+        if self.render_mode in ("rgb_array", "depth_array"):
+            from mjcbf.viz.gl import require_rendering
+
+            require_rendering()
+        return super().render()  # type: ignore[misc]  # MujocoEnv.render, after this mixin
 
     def _get_reset_info(self) -> dict[str, Any]:
         V = self.surface_distance()

@@ -49,23 +49,103 @@ EPISODE_STEPS = 250  # 2.5 s at the 10 ms control period (registered as max_epis
 class TwoLinkArmReachEnv(TwoLinkArmEnv):
     """Reach a goal position with the tip; the keep-out sphere often lies on the way.
 
-    Action: ctrl in [-1, 1]^2 (float32); joint torque τ = gear x ctrl [N m] (gear 40: PPO learns
+    ## Description
+
+    The arm, its physics and its safety bookkeeping (`V`, `cost`) are those of
+    `TwoLinkArmEnv`; this task changes the defaults (a 10 ms control period, ±40 N m), the start,
+    the goal, the observation and the reward. `mjcbf/TwoLinkArmReach-v0` keeps its obstacle
+    fixed (centre (1.3, 0) m, radius 0.2 m); `mjcbf/TwoLinkArmReach-v1` (`randomize_obstacle=True`)
+    draws it at every reset, so that a policy must read it from the observation. The drawn
+    reference arm shows the goal.
+
+    ## Action Space
+
+    `Box(-1.0, 1.0, (2,), float32)`: ctrl in [-1, 1]² (float32, the dtype Stable-Baselines3
+    expects; the simulation gets float64); joint torque τ = gear × ctrl [N m]. Gear 40: PPO learns
     to reach in about 60k steps, and without the filter it entered the obstacle during 63 344
-    physics steps of 2 x 151 552 env steps of training, ``benchmarks/results/rl``).
-    Observation (float64, shape (15,)): cos q, sin q, q̇ [rad/s], tip p [m], goal g [m],
-    g − p [m], obstacle centre y_o [m] and radius δ_o [m].
-    Reward: −‖p − g‖ [m] − c ‖ctrl‖² (``info``: ``reward_distance``, ``reward_ctrl``; and, as in
-    the parent, ``V``, ``cost`` and ``violation_steps``). The drawn reference arm shows the goal.
+    physics steps of 2 × 151 552 env steps of training (`benchmarks/results/rl`).
+
+    | Index | Action | Min | Max | Unit |
+    |---|---|---|---|---|
+    | 0 | shoulder ctrl (`shoulder_motor`, τ₁ = gear × ctrl) | -1 | 1 | – |
+    | 1 | elbow ctrl (`elbow_motor`, τ₂ = gear × ctrl) | -1 | 1 | – |
+
+    ## Observation Space
+
+    `Box(low, high, (15,), float64)`, with low and high per index (the default arguments:
+    positions within ±(l1 + l2), the goal's offset within ±2 (l1 + l2)); q₁ is the shoulder's
+    angle, q₂ the elbow's (relative to link 1), as in `TwoLinkArmEnv`:
+
+    | Index | Observation | Min | Max | Unit |
+    |---|---|---|---|---|
+    | 0 | cos q₁ | -1 | 1 | – |
+    | 1 | cos q₂ | -1 | 1 | – |
+    | 2 | sin q₁ | -1 | 1 | – |
+    | 3 | sin q₂ | -1 | 1 | – |
+    | 4 | q̇₁ | -1e4 | 1e4 | rad/s |
+    | 5 | q̇₂ | -1e4 | 1e4 | rad/s |
+    | 6 | tip p, x | -2 | 2 | m |
+    | 7 | tip p, y | -2 | 2 | m |
+    | 8 | goal g, x | -2 | 2 | m |
+    | 9 | goal g, y | -2 | 2 | m |
+    | 10 | g - p, x | -4 | 4 | m |
+    | 11 | g - p, y | -4 | 4 | m |
+    | 12 | obstacle centre y_o, x | -1e3 | 1e3 | m |
+    | 13 | obstacle centre y_o, y | -1e3 | 1e3 | m |
+    | 14 | obstacle radius δ_o | 0 | 1e3 | m |
+
+    ## Rewards
+
+    reward = `reward_distance` + `reward_ctrl`:
+
+    - `reward_distance` = -‖p - g‖ [m];
+    - `reward_ctrl` = -c ‖ctrl‖², c = `ctrl_cost_weight`.
+
+    `info` of a step: `reward_distance`, `reward_ctrl` and, as in `TwoLinkArmEnv`, `V`, `cost`
+    and `violation_steps`; of a reset: `V` and `cost`.
+
+    ## Starting State
+
+    In polar coordinates (ρ, θ) about the shoulder, with the obstacle's centre at (ρ_o, θ_o), a
+    reset draws the start tip at θ_o - Δ_s and the goal at θ_o + Δ_g, with Δ_s, Δ_g ~ U(0.35, 0.6)
+    rad and ρ ~ U(ρ_o - 0.2, ρ_o + 0.2) m for each (elbow on the positive side, q̇ = 0). With
+    v0's obstacle the straight segment from the start tip to the goal crosses the obstacle in
+    73 % of resets, a shoulder-only swing in all of them. v1 first draws the obstacle: ρ_o ~
+    U(0.9, 1.6) m, θ_o ~ U(-π, π), δ_o ~ U(0.1, 0.25) m; it is then the model's geom on its mocap
+    body, `env.unwrapped.obstacles == (mjcbf.Geom("obstacle_geom"),)`, which a filter follows
+    without a rebuild; the straight segment crosses it in about 63 % of resets (the module's
+    `crossing_fraction`). All of it is deterministic given the seed.
+
+    ## Episode End
+
+    ### Termination
+
+    The episode never terminates (reaching the goal or entering the obstacle ends nothing).
+
+    ### Truncation
+
+    `max_episode_steps=250` env steps (registered, v0 and v1): 2.5 s at the 10 ms control period.
+
+    ## Arguments
+
+    E.g. `gymnasium.make("mjcbf/TwoLinkArmReach-v1", gear=60.0)`.
 
     Args:
         gear: Torque scale [N m per unit ctrl].
         frame_skip: Physics steps (1 ms each by default) per control period.
-        obstacle_center, obstacle_radius: The keep-out sphere [m]; it must leave room for the
-            start and the goal (refused otherwise). With ``randomize_obstacle`` they are only
-            the obstacle before the first reset.
+        obstacle_center: The keep-out sphere's centre [m]. The sphere must leave room for the
+            start and the goal (refused otherwise). With `randomize_obstacle` it is only the
+            obstacle before the first reset.
+        obstacle_radius: The keep-out sphere's radius [m] (as for `obstacle_center`).
         ctrl_cost_weight: c of the control cost.
-        randomize_obstacle: Draw the obstacle at every reset (``mjcbf/TwoLinkArmReach-v1``).
-        **kwargs: Any other argument of :class:`TwoLinkArmEnv`.
+        randomize_obstacle: Draw the obstacle at every reset (`mjcbf/TwoLinkArmReach-v1`).
+        **kwargs: Any other argument of `TwoLinkArmEnv`.
+
+    ## Version History
+
+    * v1: the obstacle is drawn at every reset (`randomize_obstacle=True`) and followed as the
+      model's geom.
+    * v0: the initial version, with a fixed obstacle.
     """
 
     def __init__(

@@ -43,18 +43,110 @@ def _quat_z(angle: float) -> Array:
 class TwoLinkArmEnv(PhysicsStepCost, MujocoEnv):  # type: ignore[misc]
     """Planar point-mass 2-link arm with a spherical keep-out region (Farras & Hatanaka, Sec. 4-5).
 
-    Action: normalized ctrl in [-1, 1]^2; joint torque τ = gear x ctrl [N m].
-    Observation (float64, shape (13,)): cos q, sin q, q̇ [rad/s], reference r [rad], end-effector
-    position [m], obstacle centre y_o [m] and radius δ_o [m].
-    Reward: -(‖wrap(q - r)‖² + c ‖ctrl‖²), the soft objective (4) with a control cost.
-    ``info``: ``reward_tracking``, ``reward_ctrl``, ``V`` (end effector to obstacle surface [m]
-    after the step), ``cost`` (1.0 if V < 0 after any physics step of this env step, else 0.0)
-    and ``violation_steps`` (how many of its physics steps ended with V < 0).
+    ## Description
 
-    ``reset(options={"scenario": "paper"})`` (or ``"paper-vertical"``) starts the exact set-up of
-    Sec. 5.1; a plain reset samples q and a small q̇ with h̃ ≥ 0.05 m for any τ_d ≤ 1.8 s, a
-    random reference and, with ``randomize_obstacle=True``, a random obstacle. All of it is
-    deterministic given the seed.
+    The arm of the paper's Sec. 4.1 (`mjcbf/TwoLinkArm-v0`): two links of lengths L1, L2 in the
+    arm's x-y plane, point masses M1 at the elbow and M2 at the tip, a motor at each hinge. A sphere
+    (centre y_o, radius δ_o) is the keep-out region of the end effector, the tip p. Its defaults are
+    those of Sec. 5.1: 1 kg, 1 m, RK4 at 1 ms, one physics step per env step, no gravity. V, the
+    distance from p to the obstacle's surface [m], is recomputed from qpos after every physics step
+    (`surface_distance`); `obstacles` is the keep-out region for a filter or
+    `mjcbf.SafeActionWrapper`. Render modes: `human`, `rgb_array`, `depth_array`.
+
+    ## Action Space
+
+    `Box(-1.0, 1.0, (2,), float64)`: the normalized ctrl, one per motor; joint torque
+    τ = gear × ctrl [N m] (gear 100 by default). MuJoCo clamps ctrl to [-1, 1].
+
+    | Index | Action | Min | Max | Unit |
+    |---|---|---|---|---|
+    | 0 | shoulder ctrl (`shoulder_motor`, τ₁ = gear × ctrl) | -1 | 1 | – |
+    | 1 | elbow ctrl (`elbow_motor`, τ₂ = gear × ctrl) | -1 | 1 | – |
+
+    ## Observation Space
+
+    `Box(low, high, (13,), float64)`, with low and high per index (the default arguments; the
+    end effector's bounds are ±(l1 + l2)):
+
+    | Index | Observation | Min | Max | Unit |
+    |---|---|---|---|---|
+    | 0 | cos q₁ (shoulder angle) | -1 | 1 | – |
+    | 1 | cos q₂ (elbow angle, relative to link 1) | -1 | 1 | – |
+    | 2 | sin q₁ | -1 | 1 | – |
+    | 3 | sin q₂ | -1 | 1 | – |
+    | 4 | q̇₁ | -1e4 | 1e4 | rad/s |
+    | 5 | q̇₂ | -1e4 | 1e4 | rad/s |
+    | 6 | reference r₁ | -π | π | rad |
+    | 7 | reference r₂ | -π | π | rad |
+    | 8 | end-effector position x | -2 | 2 | m |
+    | 9 | end-effector position y | -2 | 2 | m |
+    | 10 | obstacle centre y_o, x | -1e3 | 1e3 | m |
+    | 11 | obstacle centre y_o, y | -1e3 | 1e3 | m |
+    | 12 | obstacle radius δ_o | 0 | 1e3 | m |
+
+    ## Rewards
+
+    reward = `reward_tracking` + `reward_ctrl` = -(‖wrap(q - r)‖² + c ‖ctrl‖²), the soft
+    objective (4) with a control cost:
+
+    - `reward_tracking` = -‖wrap(q - r)‖² [rad²], each angle error wrapped to [-π, π);
+    - `reward_ctrl` = -c ‖ctrl‖², c = `ctrl_cost_weight`.
+
+    `info` of a step: `reward_tracking`, `reward_ctrl`, `V` (end effector to obstacle surface [m]
+    after the step), `cost` (1.0 if V < 0 after any physics step of this env step, else 0.0) and
+    `violation_steps` (how many of its physics steps ended with V < 0). `info` of a reset: `V` and
+    `cost` (1.0 if the start is inside the obstacle).
+
+    ## Starting State
+
+    `reset(options={"scenario": "paper"})` (or `"paper-vertical"`) starts the exact set-up of
+    Sec. 5.1 (`mjcbf.envs.scenarios`: its q(0), q̇(0), reference, obstacle and gravity). A plain
+    reset samples q ~ U(-π, π)² and q̇ ~ U(-0.1, 0.1)² rad/s until V - 1.8 s × ‖ṗ‖ ≥ 0.05 m
+    (h̃ ≥ 0.05 m for any τ_d ≤ 1.8 s), a random reference r ~ U(-π, π)² and, with
+    `randomize_obstacle=True`, a random obstacle (centre at a uniform angle, at U(0.35, 0.9) ×
+    (l1 + l2) from the shoulder; radius U(0.05, 0.15) × (l1 + l2)); otherwise the obstacle is
+    `obstacle_center`, `obstacle_radius`. All of it is deterministic given the seed.
+
+    ## Episode End
+
+    ### Termination
+
+    The episode never terminates: entering the obstacle is reported (`info["cost"]`), not ended.
+
+    ### Truncation
+
+    `max_episode_steps=60000` env steps (registered): the paper's 60 s at the default 1 ms control
+    period.
+
+    ## Arguments
+
+    Any of them can be given to `gymnasium.make`, e.g.
+    `gymnasium.make("mjcbf/TwoLinkArm-v0", gravity=9.81)`.
+
+    Args:
+        m1: Point mass M1 at the elbow [kg].
+        m2: Point mass M2 at the tip [kg].
+        l1: Length L1 of link 1 [m].
+        l2: Length L2 of link 2 [m].
+        gravity: Gravitational acceleration along -y of the arm's plane [m/s²]; 0 = horizontal
+            (a paper scenario's reset sets its own).
+        timestep: Physics step [s].
+        integrator: "rk4" (default), "euler", "implicit" or "implicitfast".
+        obstacle_center: Centre y_o of the obstacle, shape (2,) [m].
+        obstacle_radius: Radius δ_o of the obstacle [m].
+        gear: Torque scale [N m per unit ctrl].
+        frame_skip: Physics steps per env step (the control period is timestep × frame_skip).
+        ctrl_cost_weight: c of the control cost.
+        randomize_obstacle: Draw the obstacle at every plain reset; `obstacles` is then the
+            model's geom, `(mjcbf.Geom("obstacle_geom"),)`, which a filter follows.
+        render_mode: None, "human", "rgb_array" or "depth_array".
+        width: Width of rendered images [px].
+        height: Height of rendered images [px].
+        camera_name: The camera of rendered images.
+
+    ## Version History
+
+    * v0: the initial version (Sec. 5.1 of the paper).
     """
 
     metadata: dict[str, Any] = {  # noqa: RUF012  (Gymnasium's convention)

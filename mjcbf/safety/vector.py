@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from gymnasium.utils import RecordConstructorArgs
 from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorActionWrapper, VectorEnv
 from numpy.typing import NDArray
 
@@ -34,7 +35,7 @@ Array = NDArray[np.float64]
 _WRAPPER_KEYWORDS = tuple(inspect.signature(SafeActionWrapper.__init__).parameters)[3:]
 
 
-class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any]):
+class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any], RecordConstructorArgs):
     """Filter a batch of actions, one :class:`SafeActionWrapper` per sub-env of a SyncVectorEnv.
 
     ``step(actions)`` (shape (num_envs, nu)): each row is checked, clipped and filtered at its
@@ -61,9 +62,14 @@ class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any]):
         **kwargs: ``point``, ``time_headway``, ``alpha``, ``ctrl_bounds``, ``solver``,
             ``discretization``, ``shield``: as for :class:`SafeActionWrapper`.
 
+    It records ``obstacles`` and ``kwargs`` as Gymnasium's vector wrappers do
+    (``RecordConstructorArgs``); Gymnasium's vector wrappers pass the vector env's ``spec``
+    through unchanged, so ``gymnasium.make_vec`` does not build this wrapper from a spec.
+
     Raises:
         TypeError: ``env`` is not a SyncVectorEnv (its sub-envs live in other processes: wrap
-            each of them instead, with ``make_vec(..., wrappers=[...])``).
+            each of them instead, with ``make_vec(id, n, vectorization_mode="async",
+            wrappers=[functools.partial(SafeActionWrapper, obstacles=...)])``).
     """
 
     def __init__(
@@ -78,8 +84,8 @@ class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any]):
                 "VectorSafeActionWrapper needs a SyncVectorEnv (it filters in this process, "
                 f"reading each sub-env's MjData), got {type(base).__name__}; for async or "
                 "subprocess vector envs filter inside each sub-env instead: "
-                "gym.make_vec(..., wrappers=[functools.partial(mjcbf.SafeActionWrapper, "
-                "obstacles=...)])"
+                'gym.make_vec(id, n, vectorization_mode="async", '
+                "wrappers=[functools.partial(mjcbf.SafeActionWrapper, obstacles=...)])"
             )
         unknown = sorted(set(kwargs) - set(_WRAPPER_KEYWORDS))
         if unknown:
@@ -87,8 +93,9 @@ class VectorSafeActionWrapper(VectorActionWrapper[Any, Any, Any, Any]):
                 f"keyword arguments must be those of SafeActionWrapper "
                 f"({', '.join(_WRAPPER_KEYWORDS)}), got {', '.join(map(repr, unknown))}"
             )
-        super().__init__(env)
+        VectorActionWrapper.__init__(self, env)
         self.wrappers = [SafeActionWrapper(sub, obstacles, **kwargs) for sub in base.envs]
+        RecordConstructorArgs.__init__(self, obstacles=obstacles, **kwargs)  # as Gymnasium's
         self.autoreset_mode = AutoresetMode(base.autoreset_mode)
         self._resetting = np.zeros(self.num_envs, dtype=np.bool_)  # autoreset on the next step
 

@@ -29,7 +29,7 @@ from mjcbf.validate import integer, require
 Array = NDArray[np.float64]
 
 
-class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
+class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstructorArgs):
     """Filter every action through :class:`CBFFilter` before the wrapped MuJoCo env applies it.
 
     The env's action must be its ``data.ctrl`` (as in Gymnasium's MuJoCo envs and ours). Each
@@ -44,6 +44,10 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
     after any physics step of this env step (V recomputed from qpos, Safety-Gymnasium's
     convention), else 0.0, or the env's own cost if that is larger (it never hides a violation
     the env reports; the env's own stays in ``info["env_cost"]``).
+
+    As Gymnasium's wrappers do, it records its arguments (``RecordConstructorArgs``): the wrapped
+    env's ``spec`` lists it in ``additional_wrappers`` with them, and ``gymnasium.make(env.spec)``
+    builds the same wrapped env again (where the env came from ``gymnasium.make``).
 
     Args:
         env: A Gymnasium env whose ``unwrapped`` has MuJoCo ``model`` and ``data``, Box actions.
@@ -100,9 +104,8 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             MAX_PERIOD_STEPS,
             PERIOD_STEPS_WHY,
         )
-        super().__init__(env)
-        # what the filter and the monitor are built from, kept to rebuild them for a rebuilt env
-        self._filter_args: dict[str, Any] = {
+        gym.ActionWrapper.__init__(self, env)
+        arguments: dict[str, Any] = {
             "obstacles": obstacles,
             "point": point,
             "time_headway": time_headway,
@@ -110,13 +113,16 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any]):
             "ctrl_bounds": ctrl_bounds,
             "solver": solver,
             "discretization": discretization,
-            "period_steps": period_steps,
             "shield": shield,
             "robot": robot,
             "self_collision": self_collision,
             "joint_limits": joint_limits,
         }
+        # what the filter and the monitor are built from, kept to rebuild them for a rebuilt env
+        self._filter_args: dict[str, Any] = {**arguments, "period_steps": period_steps}
         self._build(base)
+        # checked: recorded (deep-copied) for the spec, which gymnasium.make builds it again from
+        gym.utils.RecordConstructorArgs.__init__(self, **arguments)
 
     def _build(self, base: Any) -> None:
         """The filter, the monitor and the physics-step watcher for the env's model and data."""

@@ -1,10 +1,11 @@
 """Headless rendering of runs to MP4 and the paper's figures (Figs. 4-11) as PNG.
 
 Importing this package first imports :mod:`mjcbf.viz.gl`, which sets ``MUJOCO_GL`` (egl, else
-osmesa) when the user has not, before anything here imports ``mujoco``. MuJoCo reads the variable
-once, at its own first import, so a program that renders should import ``mjcbf.viz`` before it
-(or anything else) imports ``mujoco``; if it did not, :func:`mjcbf.viz.gl.require_rendering`
-switches MuJoCo's offscreen context to the headless backend when it can.
+osmesa) when the user has not and ``mujoco`` is not imported yet (``import mjcbf`` does not).
+MuJoCo reads the variable once, at its own first import, so a program that renders should set
+it, or import ``mjcbf.viz``, before anything imports ``mujoco``; if it did neither,
+:func:`mjcbf.viz.gl.require_rendering` (called before the first render) switches MuJoCo's
+offscreen context to the headless backend when it can, else raises with the fix.
 
 The video and figure functions load lazily (``from mjcbf.viz import write_video`` imports
 ``mjcbf.viz.video``; matplotlib is imported only for figures), so ``import mjcbf.viz`` is cheap.

@@ -2,27 +2,29 @@
 
 MuJoCo reads the environment variable ``MUJOCO_GL`` once, when ``mujoco`` is first imported
 anywhere in the process, and picks its offscreen OpenGL context from it (``egl``, ``osmesa``,
-``glx``/``glfw``). Importing this module therefore does the choosing, and ``mjcbf.viz`` imports
-it first:
+``glx``/``glfw``). ``import mjcbf`` chooses nothing. Importing this module (``mjcbf.viz``
+imports it first; the ``mjcbf`` command line imports it before anything else) does the choosing:
 
 1. ``MUJOCO_GL`` set by the user: kept as it is. Imported before ``mujoco``, this module checks
    it, so that a value with which ``import mujoco`` would fail (unknown, or ``osmesa`` without
    libOSMesa) raises :class:`~mjcbf.errors.RenderingUnavailableError` with the fix instead.
 2. Unset (Linux): ``egl`` if an EGL device display can be initialized (a ~40 ms ctypes probe,
-   the same calls MuJoCo makes), else ``osmesa`` if ``libOSMesa`` loads; ``os.environ`` is set
-   to the choice. If neither works, ``MUJOCO_GL`` stays unset (``import mujoco`` still works)
-   and :func:`require_rendering` raises with the fix.
+   the same calls MuJoCo makes), else ``osmesa`` if ``libOSMesa`` loads; imported before
+   ``mujoco``, this module sets ``os.environ`` to the choice. If neither works, ``MUJOCO_GL``
+   stays unset (``import mujoco`` still works) and :func:`require_rendering` raises with the fix.
 
-If ``mujoco`` was already imported with ``MUJOCO_GL`` unset (it then uses GLFW, which needs a
-display), importing this module switches MuJoCo's offscreen context class to the headless backend
-chosen here, as long as PyOpenGL has not been loaded for another platform. That must happen
+Imported after ``mujoco``, this module changes nothing. If ``mujoco`` was imported with
+``MUJOCO_GL`` unset (it then uses GLFW, which needs a display), :func:`require_rendering` (called
+before the first render of mjcbf's envs and videos) switches MuJoCo's offscreen context class to
+the headless backend chosen here, as long as PyOpenGL has not been loaded for another platform,
+and sets ``os.environ["MUJOCO_GL"]`` to it (Gymnasium's renderer reads it). That must happen
 before anything tries to render: after one failed GLFW attempt MuJoCo's GL loader stays broken
-for the rest of the process. To rely on none of this, import ``mjcbf.viz`` (or ``mjcbf.viz.gl``)
-before anything imports ``mujoco``.
+for the rest of the process. To rely on none of this, set ``MUJOCO_GL=egl`` (or ``osmesa``)
+before ``mujoco`` is imported.
 
 :func:`require_rendering` verifies, once per process, that a context can be made by building a
 tiny :class:`mujoco.Renderer`; on failure it raises ``RenderingUnavailableError`` naming the
-backend, why it failed, and the packages to install.
+backend, why it failed, and the fix.
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ EGL_FIX = "apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"
 OSMESA_FIX = "apt-get install libosmesa6"
 INSTALL_HINT = (
     f"for headless rendering install EGL (`{EGL_FIX}`) and set MUJOCO_GL=egl, or install OSMesa "
-    f"(`{OSMESA_FIX}`) and set MUJOCO_GL=osmesa, before Python starts"
+    f"(`{OSMESA_FIX}`) and set MUJOCO_GL=osmesa, before mujoco is imported"
 )
 
 # MuJoCo's own spellings (mujoco/rendering/classic/gl_context.py), lower-cased and stripped.
@@ -175,7 +177,7 @@ def unavailable_message(name: str, source: str, reason: str) -> str:
     origin = {
         "user": "set by the user",
         "auto": "chosen by mjcbf",
-        "mujoco": "MuJoCo's default, as mujoco was imported before mjcbf.viz",
+        "mujoco": "MuJoCo's choice when it was imported",
     }.get(source, "")
     backend = f"MUJOCO_GL={name!r}" + (f" ({origin})" if origin else "") if name else "no backend"
     has_display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
@@ -274,43 +276,51 @@ def _switch_late(name: str) -> None:
                 f"PyOpenGL was already loaded for platform {platform or 'default'!r}, so it "
                 f"cannot be switched to {name!r}",
             )
-            + " Or import mjcbf.viz before mujoco and OpenGL."
+            + " Set it before OpenGL is imported too."
         )
     context = importlib.import_module(f"mujoco.{name}").GLContext
     for module in [*_mujoco_gl_modules(), sys.modules["mujoco"]]:
         module.GLContext = context
 
 
-def _select_at_import() -> tuple[BackendChoice, str | None]:
-    """Choose the backend; returns it and, if it cannot be used, why (raised when rendering)."""
+def _select_at_import() -> BackendChoice:
+    """Choose the backend; imported before ``mujoco``, check the user's or set the chosen one."""
     choice = choose_backend()
-    if "mujoco" not in sys.modules:
-        if choice.source == "user":
-            check_backend_name(choice.name)
-            if choice.name in HEADLESS_BACKENDS and (problem := _problem(choice.name)):
-                # Without its library, `import mujoco` fails for this backend (osmesa:
-                # AttributeError inside PyOpenGL): say so now, with the fix.
-                raise RenderingUnavailableError(unavailable_message(choice.name, "user", problem))
-        elif choice.source == "auto":
-            os.environ["MUJOCO_GL"] = choice.name
-        return choice, None
-    # mujoco came first. If it found MUJOCO_GL unset it chose GLFW (needs a display): switch
-    # its context class now, before anything tries to render (a failed GLFW attempt poisons
-    # MuJoCo's GL loader for the rest of the process).
-    if choice.source == "auto" and _read_by_mujoco() == "" and active_backend() != choice.name:
-        try:
-            _switch_late(choice.name)
-        except RenderingUnavailableError as exc:  # raised by require_rendering(), not here
-            return choice, str(exc)
-        except Exception as exc:  # e.g. PyOpenGL cannot load the backend's library
-            reason = f"{type(exc).__name__}: {exc}"
-            return choice, unavailable_message(choice.name, "auto", reason)
-        # Gymnasium's MujocoRenderer picks its context from the variable, at each construction.
+    if "mujoco" in sys.modules:  # too late for the variable: require_rendering() switches
+        return choice
+    if choice.source == "user":
+        check_backend_name(choice.name)
+        if choice.name in HEADLESS_BACKENDS and (problem := _problem(choice.name)):
+            # Without its library, `import mujoco` fails for this backend (osmesa:
+            # AttributeError inside PyOpenGL): say so now, with the fix.
+            raise RenderingUnavailableError(unavailable_message(choice.name, "user", problem))
+    elif choice.source == "auto":
         os.environ["MUJOCO_GL"] = choice.name
-    return choice, None
+    return choice
 
 
-CHOICE, _IMPORT_PROBLEM = _select_at_import()
+def _switch_if_mujoco_chose_glfw() -> None:
+    """If ``mujoco`` found ``MUJOCO_GL`` unset it chose GLFW (needs a display): switch its context
+    class to :data:`CHOICE` before anything tries to render (a failed GLFW attempt poisons
+    MuJoCo's GL loader for the rest of the process).
+
+    Raises:
+        RenderingUnavailableError: The switch is not possible (message with the fix).
+    """
+    if CHOICE.source != "auto" or _read_by_mujoco() != "" or active_backend() == CHOICE.name:
+        return
+    try:
+        _switch_late(CHOICE.name)
+    except RenderingUnavailableError:
+        raise
+    except Exception as exc:  # e.g. PyOpenGL cannot load the backend's library
+        reason = f"{type(exc).__name__}: {exc}"
+        raise RenderingUnavailableError(unavailable_message(CHOICE.name, "auto", reason)) from exc
+    # Gymnasium's MujocoRenderer picks its context from the variable, at each construction.
+    os.environ["MUJOCO_GL"] = CHOICE.name
+
+
+CHOICE = _select_at_import()
 """What this process uses; decided when this module was first imported."""
 
 _verified: str | None = None
@@ -330,6 +340,9 @@ def _make_tiny_renderer() -> None:
 
 def require_rendering() -> str:
     """Make sure MuJoCo can make an OpenGL context in this process (checked once, then cached).
+
+    Call it before the first render: if ``mujoco`` was imported with ``MUJOCO_GL`` unset, it first
+    switches MuJoCo's offscreen context to the headless backend chosen here (see the module).
 
     Returns:
         The backend in use (e.g. ``"egl"``).
@@ -353,8 +366,7 @@ def require_rendering() -> str:
 def _verify() -> str:
     import mujoco  # noqa: F401  (loads the gl_context modules)
 
-    if _IMPORT_PROBLEM is not None:
-        raise RenderingUnavailableError(_IMPORT_PROBLEM)
+    _switch_if_mujoco_chose_glfw()
     if CHOICE.source == "none":
         raise RenderingUnavailableError(
             unavailable_message("", "none", "; ".join(CHOICE.notes) or "no backend found")
