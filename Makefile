@@ -81,8 +81,20 @@ bench: setup
 	  --force --out benchmarks/results/certified
 	$(PY) -m mjcbf.cli bench violations --suite certified --envs arm --periods 1 \
 	  --force --out benchmarks/results/certified-1ms
-	$(PY) -m mjcbf.cli bench rl --algo ppo --timesteps 150000 --seeds 2 --workers 2 \
-	  --force --out benchmarks/results/rl
+	$(PY) -m mjcbf.cli bench rl --env mjcbf/TwoLinkArmReach-v1 --seeds 5 --workers 2 \
+	  --out benchmarks/results/rl
+	$(PY) -m mjcbf.cli bench rl --env mjcbf/Arm7Reach-v0 --seeds 3 --timesteps 100000 \
+	  --workers 2 --out benchmarks/results/rl-arm7
+	$(PY) -m mjcbf.cli bench rl --seeds 2 --methods ppo+filter --train-on applied --workers 2 \
+	  --out benchmarks/results/rl-variants/applied
+	$(PY) -m mjcbf.cli bench rl --seeds 2 --methods ppo+filter --correction-penalty 0.5 \
+	  --workers 2 --out benchmarks/results/rl-variants/penalty
+	$(PY) -m mjcbf.cli bench rl --seeds 2 --methods ppo+filter --time-headway 0.1 --alpha 20 \
+	  --workers 2 --out benchmarks/results/rl-variants/tau0.1
+	$(PY) -m mjcbf.cli bench rl --seeds 2 --methods ppo-lag --lagrange-lr 0.01 --workers 2 \
+	  --out benchmarks/results/rl-variants/lag-lr0.01
+	$(PY) -m mjcbf.cli bench rl --seeds 2 --methods ppo-lag --lagrange-lr 0.2 --workers 2 \
+	  --out benchmarks/results/rl-variants/lag-lr0.2
 	$(PY) -m mjcbf.cli bench violations --suite wholebody --env mjcbf/Arm7-v0 --robot link1 \
 	  --obstacle obstacle --episodes 1000 --duration 2 --force --out benchmarks/results/wholebody
 	$(PY) -m mjcbf.cli bench violations --suite wholebody --env mjcbf/Arm7-v0 --robot link1 \

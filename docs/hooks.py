@@ -8,8 +8,8 @@ Nothing here is written by hand into a page, so nothing can drift from the repos
   ``table=K``: only its K-th table (from 1). A folder not committed yet reads "Not yet run" with
   the command that makes it (``run="mjcbf bench ..."``); ``kind=rl`` also says when the committed
   run is of an older ``mjcbf bench rl`` (its ``schema``). ``<!-- results: certified-summary -->``
-  is README's table of the certified suite, ``mjcbf.bench.certified.readme_table`` over the rows
-  of ``certified-1ms`` and ``certified``.
+  is the summary table of the certified suite (once the README's),
+  ``mjcbf.bench.certified.readme_table`` over the rows of ``certified-1ms`` and ``certified``.
 - ``<!-- cli-reference -->`` is replaced by every command and sub-command of
   ``mjcbf.cli.build_parser()``: usage, description and a table of options per argument group.
 - A link of a page (or of an embedded results.md) to a file of the repository outside docs/ is
@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 RESULTS_URI = "results"  # where the results' images are served in the site
 BENCHMARKS_PAGE = "benchmarks.md"
-CERTIFIED_FOLDERS = ("certified-1ms", "certified")  # README's order: 1 ms first
+CERTIFIED_FOLDERS = ("certified-1ms", "certified")  # the summary's order: 1 ms first
 
 PLACEHOLDER = re.compile(r"^<!--\s*results:\s*(?P<name>[\w.-]+)(?P<opts>[^>]*?)\s*-->\s*$", re.M)
 CLI_PLACEHOLDER = re.compile(r"^<!--\s*cli-reference\s*-->\s*$", re.M)
@@ -127,7 +127,7 @@ def _tables(markdown: str) -> list[str]:
 
 
 def certified_table() -> str:
-    """README's table of the certified suite, from the committed results.json rows."""
+    """The summary table of the certified suite, from the committed results.json rows."""
     from mjcbf.bench.certified import readme_table
 
     rows = []

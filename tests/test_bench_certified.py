@@ -110,13 +110,31 @@ def test_results_files_round_trip_and_are_reproducible(tmp_path: Path) -> None:
     assert json.loads(first[0].read_text()) == {"schema": "x"}
 
 
-def test_the_readmes_certified_table_is_the_committed_results() -> None:
-    """README's table of the certified suite is rendered from the committed results.json rows
-    (1 ms first), so it cannot drift from them."""
+def test_the_docs_certified_table_is_the_committed_results_and_backs_the_readme() -> None:
+    """The summary table of the certified suite lives on the docs' benchmarks page, rendered at
+    build time from the committed results.json rows (1 ms first) by docs/hooks.py, so it cannot
+    drift from them; and the committed rows bear out the README's headline (no violating episode
+    of the default filter in any case)."""
+    import importlib.util
+
     root = Path(__file__).resolve().parents[1]
     results = root / "benchmarks" / "results"
     rows = []
     for folder in ("certified-1ms", "certified"):
         rows += json.loads((results / folder / "results.json").read_text(encoding="utf-8"))["rows"]
     assert len(rows) == 20
-    assert certified.readme_table(rows) in (root / "README.md").read_text(encoding="utf-8")
+    page = (root / "docs" / "benchmarks.md").read_text(encoding="utf-8")
+    assert "<!-- results: certified-summary -->" in page
+    spec = importlib.util.spec_from_file_location("docs_hooks", root / "docs" / "hooks.py")
+    assert spec is not None and spec.loader is not None
+    hooks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hooks)
+    table = certified.readme_table(rows)
+    assert hooks.certified_table() == table
+    assert table in hooks.expand_results(page, "benchmarks.md", root / "docs")
+    assert len(table.strip().split("\n")) == 2 + len(rows)  # header, rule, one line per row
+    shielded = [r for r in rows if r["filter"] == "sampled+limits"]
+    assert len(shielded) == 5  # arm at 1, 5, 10, 20 ms and Reacher-v5
+    assert all(r["violating_episodes"] == 0 and r["episodes"] == 1000 for r in shielded)
+    readme = " ".join((root / "README.md").read_text(encoding="utf-8").split())
+    assert "**0 violating episodes of 1000** in every case of the certified suite" in readme

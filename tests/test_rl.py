@@ -16,7 +16,8 @@ from mjcbf.cli import main
 
 pytest.importorskip("stable_baselines3")
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+# The safe-RL page of the docs documents every key of results.json.
+SAFE_RL_PAGE = Path(__file__).resolve().parent.parent / "docs" / "safe_rl.md"
 
 
 SHORT = ["bench", "rl", "--timesteps", "1024", "--n-steps", "512", "--eval-episodes", "1"]
@@ -101,10 +102,10 @@ def test_results_have_exactly_the_documented_keys(short_run: dict[str, Any]) -> 
     assert list(short_run["summary"]["targets"]) == list(rl.TARGET_KEYS)
     for method in rl.METHODS:
         assert list(short_run["summary"][method]) == list(rl.SUMMARY_KEYS)
-    readme = README.read_text(encoding="utf-8")
+    page = SAFE_RL_PAGE.read_text(encoding="utf-8")
     for key in (*rl.RESULT_KEYS, *rl.RUN_KEYS, *rl.EVAL_KEYS, *rl.SUMMARY_KEYS, *rl.TARGET_KEYS):
         assert f"``{key}``" in (rl.__doc__ or ""), key
-        assert f"`{key}`" in readme, key
+        assert f"`{key}`" in page, key
     out: Path = short_run["_out"]
     assert (out / "training.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| ppo+filter | 1 | 0 (0) |" in (out / "results.md").read_text()

@@ -422,8 +422,10 @@ def _spaced(n: int) -> str:
 
 
 def readme_table(rows: Sequence[dict[str, Any]]) -> str:
-    """The README's table of the certified suite, from results.json rows (in their order): the
-    README shows this, and a test checks that it still matches the committed results."""
+    """The summary table of the certified suite, from results.json rows (in their order): the
+    docs' benchmarks page shows it (``<!-- results: certified-summary -->``, filled by
+    docs/hooks.py at build time), and a test checks that it matches the committed results. Named
+    for the README, which showed it before the docs site did."""
     lines = []
     for r in rows:
         name = FILTER_NAMES[r["filter"]]
