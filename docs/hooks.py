@@ -137,6 +137,13 @@ def certified_table() -> str:
     return readme_table(rows)
 
 
+def bench_outputs() -> set[str]:
+    """The result folders ``make bench`` writes (``--out benchmarks/results/NAME`` in the
+    Makefile)."""
+    makefile = (ROOT / "Makefile").read_text(encoding="utf-8")
+    return set(re.findall(r"--out benchmarks/results/(\S+)", makefile))
+
+
 def _not_yet_run(name: str, run: str | None) -> str:
     how = f" (`{run}`)" if run else ""
     return f"*Not yet run*: `benchmarks/results/{name}/` is not committed yet{how}."
@@ -168,6 +175,11 @@ def results_block(name: str, opts: dict[str, str], page_uri: str, docs_dir: Path
     folder = RESULTS / name
     md = folder / "results.md"
     if not md.is_file():
+        if name not in bench_outputs():  # a misspelt name must not read as "not yet run"
+            raise ValueError(
+                f"<!-- results: {name} -->: no benchmarks/results/{name}/results.md, and "
+                "`make bench` (the Makefile) writes no such folder"
+            )
         return _not_yet_run(name, opts.get("run"))
     text = md.read_text(encoding="utf-8")
     text = rewrite_links(text, folder, page_uri, docs_dir, repo_url=None)

@@ -3,13 +3,21 @@
 from __future__ import annotations
 
 # First, before anything imports mujoco (which reads MUJOCO_GL once, at its import): set
-# MUJOCO_GL to egl, else osmesa, unless the user did.
-import mjcbf.viz.gl  # noqa: F401
+# MUJOCO_GL to egl, else osmesa, unless the user did. A value with which mujoco cannot even be
+# imported is a one-line error and exit status 2, not a traceback.
+import sys
+
+from mjcbf.errors import RenderingUnavailableError
+
+try:
+    import mjcbf.viz.gl  # noqa: F401
+except RenderingUnavailableError as _gl_error:
+    sys.stderr.write(f"mjcbf: error: {_gl_error}\n")
+    raise SystemExit(2) from None
 
 # isort: split
 import argparse
 import importlib
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn

@@ -104,7 +104,8 @@ def towards_obstacle(
                 continue
             s = float(np.sign(model.actuator_gear[a, 0])) * g_q[model.jnt_dofadr[j]] / scale
             if position_like[a]:
-                u[a] = data.qpos[model.jnt_qposadr[j]] + _POSITION_STEP * s
+                target = data.qpos[model.jnt_qposadr[j]] + _POSITION_STEP * s
+                u[a] = servo_ctrl(model, a, target)
             else:
                 u[a] = mid[a] + half[a] * s
         return np.asarray(np.clip(u, lo, hi))
@@ -112,17 +113,32 @@ def towards_obstacle(
     return policy
 
 
+def servo_ctrl(model: mujoco.MjModel, actuator: Any, target: Any) -> Any:
+    """The ctrl at which an affine (position-like) servo on a joint holds the joint at
+    ``target`` [rad or m]: its force gain·ctrl + b₀ + b₁·(gear·q) + b₂·q̇ is zero at q = target at
+    rest, so ctrl = −(b₀ + b₁·gear·target) / gain (= target for MJCF's ``position``; for
+    Arm7Reach's normalized servos (target − c) / s). ``actuator`` and ``target`` may be arrays."""
+    gain = model.actuator_gainprm[actuator, 0]
+    b0, b1 = model.actuator_biasprm[actuator, 0], model.actuator_biasprm[actuator, 1]
+    stiffness = -b1 * model.actuator_gear[actuator, 0]
+    plain = (b0 == 0.0) & (stiffness == gain)  # MJCF's position servo: ctrl is the target, exactly
+    return np.where(plain, target, (stiffness * target - b0) / gain)
+
+
 def adversarial_policy(
     env: Any, obstacle: int, robot: tuple[int, ...] | None, point: str | None
 ) -> Policy:
-    """Through geom ``obstacle``: the constant position targets ``env.reaching_pose(c)`` (c its
-    centre at the current state), clipped to the action space, when the env has
-    ``reaching_pose``; otherwise :func:`towards_obstacle`."""
+    """Through geom ``obstacle``: the constant servo targets ``env.reaching_pose(c)`` (c its
+    centre at the current state) as ctrl (:func:`servo_ctrl`), clipped to the action space, when
+    the env has ``reaching_pose`` (its actuators are servos on joints 0..nu-1); otherwise
+    :func:`towards_obstacle`."""
     model, data = env.model, env.data
     mujoco.mj_forward(model, data)
     reaching_pose = getattr(env, "reaching_pose", None)
     if callable(reaching_pose):
         lo, hi = action_box(env)
-        target = np.clip(np.asarray(reaching_pose(data.geom_xpos[obstacle].copy())), lo, hi)
+        q = np.asarray(reaching_pose(data.geom_xpos[obstacle].copy()))
+        qpos = q[model.jnt_qposadr[model.actuator_trnid[:, 0]]]
+        target = np.clip(servo_ctrl(model, np.arange(model.nu), qpos), lo, hi)
         return lambda k, d: target
     return towards_obstacle(env, obstacle, robot, point)

@@ -282,3 +282,28 @@ def test_arm7_reach_servos_track_the_rescaled_target_with_the_same_force() -> No
         _, r_reach, *_ = reach.step(ctrl)
         np.testing.assert_allclose(reach.data.qpos, plain.data.qpos, atol=1e-9)  # type: ignore[attr-defined]
         assert r_reach == pytest.approx(r_plain, abs=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["adversarial", "towards"])
+def test_the_pushing_policies_drive_arm7_reach_into_the_box_as_arm7(kind: str) -> None:
+    """The policies map servo targets to ctrl through each actuator's gain and bias
+    (``servo_ctrl``), so on Arm7Reach-v0 (ctrl in [-1, 1]) they push exactly as on Arm7-v0."""
+    from mjcbf.policies import adversarial_policy, towards_obstacle
+    from mjcbf.safety.geometry import Subtree, resolve_robot
+
+    counts = []
+    for env_id in (mjcbf.ARM7_ENV_ID, mjcbf.ARM7_REACH_ENV_ID):
+        env: Any = gym.make(env_id).unwrapped
+        obstacle = env.model.geom("obstacle").id
+        robot = resolve_robot(env.model, Subtree("link1"))
+        make = adversarial_policy if kind == "adversarial" else towards_obstacle
+        violations = 0
+        for seed in range(3):
+            env.reset(seed=seed)
+            policy = make(env, obstacle, robot, None)
+            for k in range(100):
+                mujoco.mj_forward(env.model, env.data)
+                *_, info = env.step(np.asarray(policy(k, env.data), dtype=np.float32))
+                violations += info["violation_steps"]
+        counts.append(violations)
+    assert counts[0] > 0 and counts[0] == counts[1]

@@ -211,7 +211,14 @@ def test_the_results_placeholders_are_filled_from_the_committed_files() -> None:
     assert readme_table(rows) in filled
     first_table = hooks._tables((results / "wholebody" / "results.md").read_text("utf-8"))[0]
     assert first_table in hooks.expand_results("<!-- results: wholebody table=1 -->", "x.md", DOCS)
+    assert "rl-variants/lag-lr0.2" in hooks.bench_outputs()  # the folders make bench writes
+    hooks.bench_outputs = lambda: {"no-such-run"}  # type: ignore[attr-defined]  # not yet run
     missing = hooks.expand_results(
         '<!-- results: no-such-run run="mjcbf bench rl --out x" -->', "x.md", DOCS
     )
     assert missing.startswith("*Not yet run*") and "`mjcbf bench rl --out x`" in missing
+
+
+def test_a_misspelt_results_placeholder_fails_the_build() -> None:
+    with pytest.raises(ValueError, match="make bench"):
+        load_hooks().expand_results("<!-- results: wholebdy -->", "x.md", DOCS)

@@ -162,7 +162,7 @@ def test_first_render_without_any_headless_backend_names_the_fix() -> None:
         "gl.CHOICE = gl.BackendChoice('', 'none', ('egl: no libEGL', 'osmesa: no libOSMesa'))"
     )
     assert out["raised"].startswith(
-        "MuJoCo cannot render headless: no backend failed: egl: no libEGL; osmesa: no libOSMesa."
+        "MuJoCo cannot render headless: no backend is usable: egl: no libEGL; osmesa: no libOSMesa."
     )
     assert all(part in out["raised"] for part in FIX), out["raised"]
     assert out["MUJOCO_GL"] is None

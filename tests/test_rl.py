@@ -205,6 +205,10 @@ def test_cost_flags_exactly_the_env_steps_with_violating_physics_steps() -> None
         (["--time-headway", "nan"], "--time-headway must be a finite number > 0 [s], got nan"),
         (["--alpha", "-1"], "--alpha must be > 0 [1/s], got -1.0"),
         (["--lagrange-lr", "0"], "--lagrange-lr must be a finite number > 0, got 0.0"),
+        (
+            ["--time-budget", "10", "--backend", "ray"],
+            "--time-budget needs --backend local (Ray tasks are all submitted at the start)",
+        ),
         (["--cost-limit", "-1"], "--cost-limit must be a finite number >= 0, got -1.0"),
         (
             ["--correction-penalty", "inf"],
@@ -286,3 +290,31 @@ def test_training_on_the_applied_action_stores_u_and_its_log_probability() -> No
         else:
             assert np.any(np.abs(stored) > 1.0)  # the Gaussian's samples, not clipped or filtered
             assert not np.allclose(stored, u)
+
+
+def test_the_correction_penalty_reaches_ppo_but_not_the_reported_return() -> None:
+    sweep = rl.Sweep(env_id="mjcbf/TwoLinkArmReach-v0", correction_penalty=2.0)
+    env = rl.training_env(rl.RunSpec("ppo+filter", 0, sweep))
+    env.reset(seed=0)
+    seen = penalty = 0.0
+    done, info = False, {}
+    while not done:
+        _, reward, terminated, truncated, info = env.step(np.ones(2, dtype=np.float32))
+        seen += float(reward)
+        penalty += 2.0 * info["cbf"]["correction"]
+        done = terminated or truncated
+    assert penalty > 0.0  # full torque at the obstacle's side: the filter corrected
+    assert info["episode"]["r"] == pytest.approx(
+        seen + penalty, abs=1e-4
+    )  # Monitor: the true return
+    unfiltered = rl.training_env(rl.RunSpec("ppo", 0, sweep))  # no penalty without the filter
+    assert type(unfiltered).__name__ == "Monitor"
+
+
+def test_force_starts_the_sweep_over_and_keeps_nothing_of_the_old_one(tmp_path: Path) -> None:
+    (tmp_path / "runs" / "ppo").mkdir(parents=True)
+    (tmp_path / "runs" / "ppo" / "seed0.json").write_text("{}")
+    (tmp_path / "sittings.json").write_text("[]")
+    (tmp_path / "settings.json").write_text(json.dumps({"timesteps": 1}))
+    assert rl.sweep_folder(tmp_path, True, rl.Sweep().record()) == tmp_path
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "sittings.json").exists()

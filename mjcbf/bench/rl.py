@@ -19,8 +19,8 @@ The sweep resumes: each finished run is written to ``runs/<method>/seed<k>.json`
 as it ends, with ``settings.json`` (what every run of the sweep shares). A rerun with the same
 settings trains only the runs that are missing (more seeds or methods may be asked for); other
 settings are refused, ``--force`` starts over. ``--time-budget`` stops starting new runs after
-that many seconds, so a long sweep can be done in sittings. Every sitting rewrites the results
-from all the runs there are.
+that many seconds (local processes only), so a long sweep can be done in sittings. Every
+sitting rewrites the results from all the runs there are.
 
 results.json:
 
@@ -28,7 +28,9 @@ results.json:
   ``cost_limit``, ``lagrange_lr``, ``correction_penalty``, ``train_on``, ``eval_episodes``,
   ``eval_seed``, ``ppo``: the PPO hyperparameters, ``control_period_s``,
   ``physics_steps_per_control_step``, ``episode_steps``), ``machine``, ``code``, ``sittings``
-  (per sitting: ``date_utc``, ``wall_s``, ``runs_trained``, ``backend``, ``workers``),
+  (per sitting: ``date_utc``, ``wall_s``, ``runs_trained``, ``backend``, ``workers`` and
+  ``code``, the code it ran: a resumed sweep's runs may come from several; ``code`` above is the
+  last sitting's),
   ``training_s`` (the sum of the runs' wall times), ``missing`` (runs asked for and not there
   yet);
 - ``runs``, one per (method, seed), with ``RUN_KEYS``: ``key``, ``method``, ``seed``,
@@ -366,12 +368,22 @@ def evaluate(policy: Any, env: Any, episodes: int, seed: int = EVAL_SEED) -> dic
     }
 
 
+def training_env(spec: RunSpec) -> Any:
+    """The env ``spec`` trains on: :func:`make_env`, in SB3's ``Monitor`` (whose
+    ``info["episode"]`` is the env's own, true return), then the correction penalty of the
+    filtered methods (:func:`correction_penalized`), which only PPO sees."""
+    from stable_baselines3.common.monitor import Monitor
+
+    sweep = spec.sweep
+    env = Monitor(make_env(spec.filtered, sweep.time_headway, sweep.alpha, sweep.env_id))
+    return correction_penalized(env, sweep.correction_penalty if spec.filtered else 0.0)
+
+
 def train(spec: RunSpec, report: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Train ``spec.method``, evaluate the final policy; one record of ``RUN_KEYS``."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
-    from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
     from mjcbf.bench.lagrangian import DualAscent, LagrangeMultiplier, LagrangianReward
@@ -380,12 +392,7 @@ def train(spec: RunSpec, report: Callable[[int], None] | None = None) -> dict[st
     sweep = spec.sweep
     tau_d, gamma = sweep.time_headway, sweep.alpha
 
-    def env_fn() -> Any:
-        env = make_env(spec.filtered, tau_d, gamma, sweep.env_id)
-        penalty = sweep.correction_penalty if spec.filtered else 0.0
-        return Monitor(correction_penalized(env, penalty))  # Monitor: the return PPO gets
-
-    venv: VecEnv = DummyVecEnv([env_fn])
+    venv: VecEnv = DummyVecEnv([lambda: training_env(spec)])
     log = TrainingLog(report)
     callbacks: list[BaseCallback] = [ConvertCallback(lambda local, _: log.update(local["infos"]))]
     multiplier = None
@@ -397,10 +404,13 @@ def train(spec: RunSpec, report: Callable[[int], None] | None = None) -> dict[st
         from mjcbf.bench.applied import TrainOnApplied
 
         callbacks.append(TrainOnApplied())
-    model = PPO("MlpPolicy", venv, seed=spec.seed, device="cpu", verbose=0, **asdict(sweep.ppo))
-    start = time.perf_counter()
-    model.learn(sweep.timesteps, callback=CallbackList(callbacks))
-    wall = time.perf_counter() - start
+    try:
+        model = PPO("MlpPolicy", venv, seed=spec.seed, device="cpu", verbose=0, **asdict(sweep.ppo))
+        start = time.perf_counter()
+        model.learn(sweep.timesteps, callback=CallbackList(callbacks))
+        wall = time.perf_counter() - start
+    finally:
+        venv.close()
     log.flush()
     record: dict[str, Any] = {
         "key": spec.key,
@@ -413,11 +423,13 @@ def train(spec: RunSpec, report: Callable[[int], None] | None = None) -> dict[st
         "s_per_1k_steps": 1e3 * wall / max(log.steps, 1),
         "multiplier": None if multiplier is None else multiplier.history,
     }
-    record["eval"] = {
-        name: evaluate(model, make_env(flag, tau_d, gamma, sweep.env_id), sweep.eval_episodes)
-        for name, flag in (("unfiltered", False), ("filtered", True))
-    }
-    venv.close()
+    record["eval"] = {}
+    for name, flag in (("unfiltered", False), ("filtered", True)):
+        eval_env = make_env(flag, tau_d, gamma, sweep.env_id)
+        try:
+            record["eval"][name] = evaluate(model, eval_env, sweep.eval_episodes)
+        finally:
+            eval_env.close()
     return {k: record[k] for k in RUN_KEYS}
 
 
@@ -542,8 +554,10 @@ def sweep_folder(out: Path | None, force: bool, settings: dict[str, Any]) -> Pat
             )
         return out
     check_out(out, force)
-    if force and (out / "runs").is_dir():
-        shutil.rmtree(out / "runs")
+    if force:  # the old sweep's runs and sittings; other files are overwritten at the end
+        if (out / "runs").is_dir():
+            shutil.rmtree(out / "runs")
+        (out / "sittings.json").unlink(missing_ok=True)
     return out
 
 
@@ -858,6 +872,10 @@ def sweep_from(args: argparse.Namespace) -> Sweep:
     for name, value, ok, valid in checks:
         if not ok:
             raise InvalidParameterError(f"{name} must be {valid}, got {value}")
+    if args.time_budget is not None and args.backend == "ray":
+        raise InvalidParameterError(
+            "--time-budget needs --backend local (Ray tasks are all submitted at the start)"
+        )
     return Sweep(
         env_id=args.env,
         timesteps=args.timesteps,
@@ -886,11 +904,11 @@ def run(args: argparse.Namespace) -> int:
 
     specs = specs_from(args)
     sweep = specs[0].sweep
-    out = sweep_folder(args.out, bool(args.force), sweep.record())
     if any(importlib.util.find_spec(m) is None for m in ("stable_baselines3", "torch")):
         raise MjcbfError(
             "mjcbf bench rl needs Stable-Baselines3 and torch: pip install 'mjcbf[rl]'"
         )
+    out = sweep_folder(args.out, bool(args.force), sweep.record())
     import gymnasium as gym
 
     from mjcbf.bench import report
@@ -924,6 +942,7 @@ def run(args: argparse.Namespace) -> int:
             "runs_trained": len(trained),
             "backend": args.backend,
             "workers": args.workers,
+            "code": code,
         }
     )
     files.write_json(sittings_file, sittings)

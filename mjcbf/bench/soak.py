@@ -367,6 +367,9 @@ def render_round(track: Track, kind: str) -> int:
     """Make a renderer of ``kind``, draw :data:`RENDER_FRAMES` frames, close it; the frames."""
     frames = 0
     if kind == "mujoco.Renderer":
+        from mjcbf.viz.gl import require_rendering
+
+        require_rendering()  # headless, or RenderingUnavailableError with the fix
         renderer = mujoco.Renderer(track.base.model, RENDER_HEIGHT, RENDER_WIDTH)
         try:
             for _ in range(RENDER_FRAMES):

@@ -19,7 +19,7 @@ tests/test_reach.py checks both).
 memorise it and must read it from the observation. The obstacle is then the model's geom on its
 mocap body, ``env.unwrapped.obstacles == (mjcbf.Geom("obstacle_geom"),)``, which a filter follows
 without a rebuild (its pose and size are read at every call). The straight segment crosses it in
-about 63 % of resets (``crossing_fraction``, tested ≥ 50 %).
+64.5 % of 1000 resets (``crossing_fraction``, tested ≥ 50 %).
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ class TwoLinkArmReachEnv(TwoLinkArmEnv):
     73 % of resets, a shoulder-only swing in all of them. v1 first draws the obstacle: ρ_o ~
     U(0.9, 1.6) m, θ_o ~ U(-π, π), δ_o ~ U(0.1, 0.25) m; it is then the model's geom on its mocap
     body, `env.unwrapped.obstacles == (mjcbf.Geom("obstacle_geom"),)`, which a filter follows
-    without a rebuild; the straight segment crosses it in about 63 % of resets (the module's
+    without a rebuild; the straight segment crosses it in 64.5 % of 1000 resets (the module's
     `crossing_fraction`). All of it is deterministic given the seed.
 
     ## Episode End

@@ -179,11 +179,14 @@ def unavailable_message(name: str, source: str, reason: str) -> str:
         "auto": "chosen by mjcbf",
         "mujoco": "MuJoCo's choice when it was imported",
     }.get(source, "")
-    backend = f"MUJOCO_GL={name!r}" + (f" ({origin})" if origin else "") if name else "no backend"
     has_display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
     if name in _DISPLAY_OR_ALIAS and not has_display:
         reason += "; GLFW/GLX needs a display and DISPLAY is not set"
-    return f"MuJoCo cannot render headless: {backend} failed: {reason}. Fix: {_fix_for(name)}."
+    fix = _fix_for(name)
+    if not name:
+        return f"MuJoCo cannot render headless: no backend is usable: {reason}. Fix: {fix}."
+    backend = f"MUJOCO_GL={name!r}" + (f" ({origin})" if origin else "")
+    return f"MuJoCo cannot render headless: {backend} failed: {reason}. Fix: {fix}."
 
 
 def check_backend_name(name: str) -> None:
