@@ -34,7 +34,7 @@ RESULTS_URI = "results"  # where the results' images are served in the site
 BENCHMARKS_PAGE = "benchmarks.md"
 CERTIFIED_FOLDERS = ("certified-1ms", "certified")  # the summary's order: 1 ms first
 
-PLACEHOLDER = re.compile(r"^<!--\s*results:\s*(?P<name>[\w.-]+)(?P<opts>[^>]*?)\s*-->\s*$", re.M)
+PLACEHOLDER = re.compile(r"^<!--\s*results:\s*(?P<name>[\w./-]+)(?P<opts>[^>]*?)\s*-->\s*$", re.M)
 CLI_PLACEHOLDER = re.compile(r"^<!--\s*cli-reference\s*-->\s*$", re.M)
 LINK = re.compile(r"(?P<bang>!?)\[(?P<text>[^\]\n]*)\]\((?P<target>[^)\s]+)\)")
 FENCE = re.compile(r"^\s*(```|~~~)")
