@@ -72,7 +72,8 @@ wheel-check: setup
 	echo "wheel-check: passed"
 
 # Rewrites the committed results, each folder named (without --out a bench writes a fresh
-# out/bench/<name>-<time> and refuses a non-empty --out unless --force).
+# out/bench/<name>-<time> and refuses a non-empty --out unless --force; the RL sweeps resume
+# instead, training only the runs their folder lacks).
 bench: EXTRAS = dev,ray,rl,peers
 bench: setup
 	$(PY) -m mjcbf.cli bench speed --force --out benchmarks/results/speed

@@ -82,3 +82,4 @@ validation:
   absolute_links: warn
   unrecognized_links: warn
   anchors: warn
+use_directory_urls: false

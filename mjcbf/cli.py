@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 # First, before anything imports mujoco (which reads MUJOCO_GL once, at its import): set
-# MUJOCO_GL to egl, else osmesa, unless the user did. A value with which mujoco cannot even be
-# imported is a one-line error and exit status 2, not a traceback.
+# MUJOCO_GL to egl, else osmesa, unless the user did. A user's value that cannot render (e.g.
+# MUJOCO_GL=disable) leaves every command that does not render working: rendering raises the
+# same RenderingUnavailableError later, a one-line error. Only a value with which mujoco cannot
+# be imported at all ends the command here, with that line and exit status 2.
 import sys
 
 from mjcbf.errors import RenderingUnavailableError
@@ -12,8 +14,11 @@ from mjcbf.errors import RenderingUnavailableError
 try:
     import mjcbf.viz.gl  # noqa: F401
 except RenderingUnavailableError as _gl_error:
-    sys.stderr.write(f"mjcbf: error: {_gl_error}\n")
-    raise SystemExit(2) from None
+    try:
+        import mujoco  # noqa: F401
+    except Exception:  # mujoco itself rejects the value (RuntimeError): nothing can run
+        sys.stderr.write(f"mjcbf: error: {_gl_error}\n")
+        raise SystemExit(2) from None
 
 # isort: split
 import argparse

@@ -102,12 +102,12 @@ def towards_obstacle(
         for a, j in enumerate(joint):
             if j < 0:
                 continue
-            s = float(np.sign(model.actuator_gear[a, 0])) * g_q[model.jnt_dofadr[j]] / scale
-            if position_like[a]:
-                target = data.qpos[model.jnt_qposadr[j]] + _POSITION_STEP * s
+            push_q = g_q[model.jnt_dofadr[j]] / scale  # along the joint
+            if position_like[a]:  # a joint target, through the servo's own gear
+                target = data.qpos[model.jnt_qposadr[j]] + _POSITION_STEP * push_q
                 u[a] = servo_ctrl(model, a, target)
-            else:
-                u[a] = mid[a] + half[a] * s
+            else:  # a force along the actuator's length: the gear's sign turns it
+                u[a] = mid[a] + half[a] * float(np.sign(model.actuator_gear[a, 0])) * push_q
         return np.asarray(np.clip(u, lo, hi))
 
     return policy
@@ -115,9 +115,10 @@ def towards_obstacle(
 
 def servo_ctrl(model: mujoco.MjModel, actuator: Any, target: Any) -> Any:
     """The ctrl at which an affine (position-like) servo on a joint holds the joint at
-    ``target`` [rad or m]: its force gain·ctrl + b₀ + b₁·(gear·q) + b₂·q̇ is zero at q = target at
-    rest, so ctrl = −(b₀ + b₁·gear·target) / gain (= target for MJCF's ``position``; for
-    Arm7Reach's normalized servos (target − c) / s). ``actuator`` and ``target`` may be arrays."""
+    ``target`` [rad or m]: its force gain·ctrl + b₀ + b₁·(gear·q) + b₂·(gear·q̇) is zero at
+    q = target at rest, so ctrl = −(b₀ + b₁·gear·target) / gain (= target for MJCF's
+    ``position``; for Arm7Reach's normalized servos (target − c) / s). ``actuator`` and
+    ``target`` may be arrays."""
     gain = model.actuator_gainprm[actuator, 0]
     b0, b1 = model.actuator_biasprm[actuator, 0], model.actuator_biasprm[actuator, 1]
     stiffness = -b1 * model.actuator_gear[actuator, 0]
@@ -130,7 +131,7 @@ def adversarial_policy(
 ) -> Policy:
     """Through geom ``obstacle``: the constant servo targets ``env.reaching_pose(c)`` (c its
     centre at the current state) as ctrl (:func:`servo_ctrl`), clipped to the action space, when
-    the env has ``reaching_pose`` (its actuators are servos on joints 0..nu-1); otherwise
+    the env has ``reaching_pose`` (each actuator a servo on a joint); otherwise
     :func:`towards_obstacle`."""
     model, data = env.model, env.data
     mujoco.mj_forward(model, data)

@@ -174,3 +174,32 @@ def test_first_render_after_opengl_was_loaded_names_the_fix() -> None:
         pytest.skip("no headless backend to switch to on this machine")
     assert "PyOpenGL was already loaded for platform 'default'" in out["raised"]
     assert all(part in out["raised"] for part in FIX), out["raised"]
+
+
+@pytest.mark.parametrize(
+    ("gl", "renders", "code"),
+    [("disable", False, 0), ("disable", True, 2), ("bogus", False, 2)],
+    ids=["disable-no-video", "disable-video", "invalid"],
+)
+def test_a_mujoco_gl_that_cannot_render_fails_only_what_renders(
+    gl: str, renders: bool, code: int, tmp_path: Path
+) -> None:
+    """MUJOCO_GL=disable: mujoco loads, so a run without video works and one with video is a
+    one-line error; a value mujoco rejects ends every command with that line."""
+    argv = ["simulate", "--duration", "0.2", "--quiet", "--out", str(tmp_path / "run")]
+    if not renders:
+        argv += ["--no-video", "--no-plots"]
+    done = subprocess.run(
+        [sys.executable, "-m", "mjcbf.cli", *argv],
+        env={**HEADLESS_ENV, "MUJOCO_GL": gl},
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert done.returncode == code, done.stderr
+    if code:
+        assert done.stderr.startswith("mjcbf: error: MuJoCo cannot render headless")
+        assert "Traceback" not in done.stderr and done.stderr.count("\n") == 1
+    else:
+        assert (tmp_path / "run" / "summary.json").is_file()

@@ -15,7 +15,8 @@ box on a mocap body placed anew at every reset):
   ``env.reaching_pose(c)``, c the centre of the first obstacle geom at the start, if the env has
   ``reaching_pose``; otherwise, at every control step, the ctrl that pushes the robot point
   nearest to that geom towards it: g = Jᵀ n at the nearest robot geom's witness point, n the unit
-  vector to the obstacle's witness point; position-like actuators get q + g/‖g‖∞ [rad], the others
+  vector to the obstacle's witness point; position-like actuators get the ctrl whose target is
+  q + g/‖g‖∞ [rad] (``mjcbf.policies.servo_ctrl``), the others
   the middle of their range plus g/‖g‖∞ times its half-width), drawn from
   ``SeedSequence(seed, spawn_key=(i, 1))``;
 - filters, each run from the identical start (the whole state, ``mj_getState`` with
