@@ -698,6 +698,9 @@ def markdown(results: dict[str, Any]) -> str:
 
 COLORS = {"ppo": "tab:red", "ppo+filter": "tab:green", "ppo-lag": "tab:orange"}
 COLORS["ppo-lag+filter"] = "tab:blue"
+# ppo-lag+filter is ppo+filter itself wherever the filtered training has no cost (λ stays 0):
+# dashed and thinner, so that the one under it still shows
+STYLES = {"ppo-lag+filter": {"linestyle": "--", "linewidth": 1.0}}
 
 
 def _on_grid(runs: Sequence[dict[str, Any]], key: str, grid: Any, window: int) -> Any:
@@ -737,7 +740,7 @@ def plot(runs: Sequence[dict[str, Any]], path: Path) -> None:
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean = np.nanmean(values, axis=0)
                 lo, hi = np.nanmin(values, axis=0), np.nanmax(values, axis=0)
-            ax.plot(grid, mean, color=color, label=label)
+            ax.plot(grid, mean, color=color, label=label, **STYLES.get(method, {"linewidth": 2.0}))
             ax.fill_between(grid, lo, hi, color=color, alpha=0.2, linewidth=0)
     ax_r.set(xlabel="env steps", ylabel="episode return (mean of 20)", title="Return")
     ax_v.set(
