@@ -18,6 +18,7 @@ pytest.importorskip("stable_baselines3")
 
 # The safe-RL page of the docs documents every key of results.json.
 SAFE_RL_PAGE = Path(__file__).resolve().parent.parent / "docs" / "safe_rl.md"
+README = SAFE_RL_PAGE.parent.parent / "README.md"
 
 
 SHORT = ["bench", "rl", "--timesteps", "1024", "--n-steps", "512", "--eval-episodes", "1"]
@@ -318,3 +319,17 @@ def test_force_starts_the_sweep_over_and_keeps_nothing_of_the_old_one(tmp_path: 
     (tmp_path / "settings.json").write_text(json.dumps({"timesteps": 1}))
     assert rl.sweep_folder(tmp_path, True, rl.Sweep().record()) == tmp_path
     assert not (tmp_path / "runs").exists() and not (tmp_path / "sittings.json").exists()
+
+
+def test_the_readme_tables_are_the_committed_sweeps() -> None:
+    """README's safe-RL tables are ``readme_table`` of the committed results (no drift)."""
+    readme = README.read_text(encoding="utf-8")
+    shown = 0
+    for folder in ("rl", "rl-arm7"):
+        path = README.parent / "benchmarks" / "results" / folder / "results.json"
+        if path.is_file():
+            results = json.loads(path.read_text(encoding="utf-8"))
+            assert results["schema"] == rl.SCHEMA
+            assert rl.readme_table(results) in readme, folder
+            shown += 1
+    assert shown >= 1

@@ -696,6 +696,25 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join([*lines, ""])
 
 
+def readme_table(results: dict[str, Any]) -> str:
+    """The README's short table of a sweep: per method, training violations, final cost and the
+    eval return (mean ± std over seeds)."""
+    lines = [
+        "| method | seeds | violating physics steps in training | final episode cost "
+        "| eval return |",
+        "|---|---|---|---|---|",
+    ]
+    for method in METHODS:
+        row = results["summary"].get(method)
+        if row is not None:
+            lines.append(
+                f"| {method} | {row['runs']} | {row['violation_steps']} | "
+                f"{_fmt(row['final_cost'], '.2f')} | {row['eval_return']:.1f} ± "
+                f"{row['eval_return_std']:.1f} |"
+            )
+    return "\n".join(lines)
+
+
 COLORS = {"ppo": "tab:red", "ppo+filter": "tab:green", "ppo-lag": "tab:orange"}
 COLORS["ppo-lag+filter"] = "tab:blue"
 # ppo-lag+filter is ppo+filter itself wherever the filtered training has no cost (λ stays 0):
