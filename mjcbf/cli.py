@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
 from mjcbf.bench import BENCHMARKS
-from mjcbf.bench.options import check_out, nonnegative_int, positive_float
+from mjcbf.bench.options import add_quiet, check_out, nonnegative_int, positive_float
 from mjcbf.envs.scenarios import SCENARIOS
 from mjcbf.errors import InvalidParameterError, MjcbfError
 
@@ -54,8 +54,6 @@ ENV_ONLY = ("robot", "point", "obstacle", "policy", "seed")
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
-    from mjcbf.bench.options import add_quiet
-
     what = p.add_argument_group(
         "what to run", "a paper scenario (--scenario, the default) or any registered env (--env)"
     )
@@ -124,8 +122,6 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mjcbf.bench.options import add_quiet
-
     parser = Parser(prog="mjcbf", description="Time-headway CBF safety filter for MuJoCo robots.")
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser(
