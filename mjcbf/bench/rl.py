@@ -635,6 +635,11 @@ def _fmt(value: Any, spec: str) -> str:
     return "–" if value is None else format(value, spec)
 
 
+def _eval_return(row: dict[str, Any]) -> str:
+    """A summary row's eval return as "mean ± std" over seeds."""
+    return f"{row['eval_return']:.1f} ± {row['eval_return_std']:.1f}"
+
+
 def markdown(results: dict[str, Any]) -> str:
     """results.md: the settings, the summary table and the targets."""
     s, summary = results["settings"], results["summary"]
@@ -666,8 +671,8 @@ def markdown(results: dict[str, Any]) -> str:
         lines.append(
             f"| {method} | {row['runs']} | {row['violation_steps']} "
             f"({row['violation_steps_max']}) | {_fmt(row['final_cost'], '.2f')} | "
-            f"{_fmt(row['cost_rate'], '.4f')} | {row['eval_return']:.1f} ± "
-            f"{row['eval_return_std']:.1f} | {row['eval_violation_steps']} | "
+            f"{_fmt(row['cost_rate'], '.4f')} | {_eval_return(row)} | "
+            f"{row['eval_violation_steps']} | "
             f"{_fmt(row['intervention_rate'], '.3f')} | {_fmt(row['infeasible_steps'], 'd')} | "
             f"{_fmt(row['s_per_1k_steps'], '.2f')} |"
         )
@@ -709,8 +714,7 @@ def readme_table(results: dict[str, Any]) -> str:
         if row is not None:
             lines.append(
                 f"| {method} | {row['runs']} | {row['violation_steps']} | "
-                f"{_fmt(row['final_cost'], '.2f')} | {row['eval_return']:.1f} ± "
-                f"{row['eval_return_std']:.1f} |"
+                f"{_fmt(row['final_cost'], '.2f')} | {_eval_return(row)} |"
             )
     return "\n".join(lines)
 
