@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 
-from mjcbf.bench import speed
+from mjcbf.bench import envstep, speed
 from mjcbf.bench.options import fresh_folder
 from mjcbf.cli import main
 
@@ -32,7 +32,11 @@ REQUIRED_CASES = {
     "env_step_wrapped_continuous",
     "env_step_raw_random",
     "env_step_wrapped_shield_random",
+    "env_step_arm7_raw",
+    "env_step_arm7_wrapped",
+    "mj_step_arm7",
 }
+RAW_CASES = {"env_step_raw", "env_step_raw_random", "env_step_arm7_raw"}
 
 
 def _positive(x: Any) -> bool:
@@ -90,7 +94,12 @@ def test_every_ratio_is_finite_and_positive(quick_run: tuple[Path, dict[str, Any
         assert r["value"] == pytest.approx(medians[r["numerator"]] / medians[r["denominator"]])
     # every non-floor case has its ratio (to the floor, to our filter, or to the raw step)
     with_ratio = {r["numerator"] for r in results["ratios"]}
-    assert keys - {"floor", "env_step_raw", "env_step_raw_random"} <= with_ratio
+    assert keys - {"floor"} - RAW_CASES <= with_ratio
+    raw_of = {
+        r["numerator"]: r["denominator"] for r in results["ratios"] if r["kind"] == "vs_raw_step"
+    }
+    assert raw_of["env_step_arm7_wrapped"] == "env_step_arm7_raw"  # each task over its own
+    assert raw_of["env_step_wrapped_shield_random"] == "env_step_raw_random"
 
 
 def test_targets_are_evaluated_or_say_why_not(quick_run: tuple[Path, dict[str, Any], int]) -> None:
@@ -209,3 +218,42 @@ def test_a_broken_peer_file_is_a_skip_with_its_reason(tmp_path: Path) -> None:
     module, missing = speed.load_peers(broken)
     assert module is None and "RuntimeError: no peers today" in missing
     assert "mjcbf_speed_peers" not in sys.modules  # no half-loaded module left behind
+
+
+def test_the_wrappers_physics_steps_are_counted_and_bound_the_ratio(
+    quick_run: tuple[Path, dict[str, Any], int],
+) -> None:
+    """Each raw env makes its frame skip of physics steps per env step (1 on the arm, 10 on
+    Arm7); the default wrapper adds its own simulations; the least ratio is 1 + n T_step / T_raw
+    from this run's medians, and no measured ratio is below it."""
+    out, results, _ = quick_run
+    cases = {c["key"]: c for c in results["cases"]}
+    assert cases["env_step_raw"]["info"]["physics_steps_per_env_step"] == 1.0
+    assert cases["env_step_arm7_raw"]["info"]["physics_steps_per_env_step"] == 10.0
+    physics = {p["case"]: p for p in results["physics"]}
+    assert set(physics) == set(envstep.RAW_OF)
+    for key, p in physics.items():
+        raw, step = cases[p["raw"]], cases[p["mj_step_case"]]
+        n = p["filter_physics_steps_per_env_step"]
+        assert n == pytest.approx(
+            p["physics_steps_per_env_step"] - p["raw_physics_steps_per_env_step"]
+        )
+        assert p["least_ratio"] == pytest.approx(1.0 + n * step["median_us"] / raw["median_us"])
+        assert p["ratio"] == pytest.approx(cases[key]["median_us"] / raw["median_us"])
+    assert physics["env_step_wrapped_continuous"]["filter_physics_steps_per_env_step"] == 0.0
+    for key in ("env_step_wrapped_shield", "env_step_arm7_wrapped"):
+        assert physics[key]["filter_physics_steps_per_env_step"] >= 1.0  # the period, at least
+    assert "## What the wrapper's own simulations cost" in (out / "results.md").read_text(
+        encoding="utf-8"
+    )
+
+
+def test_counting_physics_steps_counts_nstep_and_restores_mj_step() -> None:
+    import mujoco
+
+    before = mujoco.mj_step
+    raw = envstep.EnvStepCase(None, policy="random", task=envstep.ARM7_ENV)
+    assert envstep.count_physics_steps(raw, 3) == 30  # frame_skip 10, by nstep or one by one
+    assert mujoco.mj_step is before
+    arm = envstep.EnvStepCase(None, policy="random")
+    assert envstep.count_physics_steps(arm, 4) == 4

@@ -91,6 +91,15 @@ def test_a_time_budget_starts_no_run_after_it(tmp_path: Path) -> None:
     assert [r["key"] for r in done] == ["ppo/seed0"]
 
 
+def test_the_time_budget_starts_its_clock_when_the_first_run_may_start() -> None:
+    """The workers' start-up (seconds, more on a loaded machine) does not use up the budget: a
+    sitting always starts its first runs, then none once S seconds have passed."""
+    clock = iter([100.0, 101.5, 102.5])
+    budget = rl.TimeBudget(2.0, clock=lambda: next(clock))
+    assert [budget(), budget(), budget()] == [True, True, False]
+    assert rl.TimeBudget(None)() is True
+
+
 def test_results_have_exactly_the_documented_keys(short_run: dict[str, Any]) -> None:
     assert set(short_run) - {"_out"} == set(rl.RESULT_KEYS)
     for record in short_run["runs"]:

@@ -478,6 +478,24 @@ def _run_local(
                 yield future.result()
 
 
+class TimeBudget:
+    """``--time-budget S`` as ``may_start()``: True at its first call, which starts the clock
+    (when the workers are up: their start-up does not count, so a sitting starts its first
+    runs), then while less than S seconds have passed; always True for S = None."""
+
+    def __init__(
+        self, seconds: float | None, clock: Callable[[], float] = time.perf_counter
+    ) -> None:
+        self.seconds, self.clock = seconds, clock
+        self._start: float | None = None
+
+    def __call__(self) -> bool:
+        now = self.clock()
+        if self._start is None:
+            self._start = now
+        return self.seconds is None or now - self._start < self.seconds
+
+
 def run_all(
     specs: Sequence[RunSpec],
     workers: int,
@@ -946,11 +964,7 @@ def run(args: argparse.Namespace) -> int:
     files.write_json(out / "settings.json", sweep.record())
     have = saved_runs(out)
     todo = [s for s in specs if s.key not in have]
-    start, budget = time.perf_counter(), args.time_budget
-
-    def may_start() -> bool:
-        return budget is None or time.perf_counter() - start < budget
-
+    start, may_start = time.perf_counter(), TimeBudget(args.time_budget)
     trained = run_all(
         todo,
         args.workers,

@@ -17,7 +17,9 @@ Peers (qpsolvers, cvxpy, cbfpy) solve the same QP; they are our own tooling and 
 package, in the repository's ``benchmarks/speed_peers.py``, which this module loads when it is
 there (``load_peers``); without it they are skipped with the reason recorded in
 ``results.json``. The env-step cases time ``env.step`` raw and wrapped, and
-``vector_throughput`` the async ``gymnasium.make_vec`` with 1 and 2 workers.
+``vector_throughput`` the async ``gymnasium.make_vec`` with 1 and 2 workers (both in
+``mjcbf.bench.envstep``, which also counts the physics steps of the wrapper's own simulations:
+the least wrapped / raw ratio they allow).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.bench import files, machine
+from mjcbf.bench import envstep, files, machine
 from mjcbf.bench.options import (
     add_output_options,
     add_quiet,
@@ -51,15 +53,14 @@ Array = NDArray[np.float64]
 
 SCHEMA = "mjcbf.bench.speed/1"
 AGREEMENT_TOL = 1e-5  # [ctrl units] a peer agrees with us when max |u_peer − u_ours| ≤ this
-TAU_D = 1.8  # time headway τ_d [s]
-ALPHA = 1.0  # γ of α(h̃) = γ h̃ [1/s]
+TAU_D, ALPHA = envstep.FILTER_OF[envstep.ARM_ENV]  # τ_d [s], γ of α(h̃) = γ h̃ [1/s]
 
 # The benchmark state: tip ≈ (-0.569, -1.900) m, V ≈ 0.378 m, h̃ ≈ 0.112 m, moving towards the
 # obstacle; the nominal ctrl pushes further in, so the filter must correct it.
 Q0 = (-math.pi / 2 - 0.16, -math.pi / 12)  # [rad]
 QD0 = (0.06, 0.03)  # [rad/s]
 U_NOMINAL = (-0.97, 0.9)  # [ctrl units]; the unbounded answer leaves the box: the box binds in P2
-PAPER_SPHERE = ((0.0, -2.0), 0.2)  # centre [m], radius [m]
+PAPER_SPHERE = envstep.ARM_SPHERE  # centre [m], radius [m]
 EIGHT_SPHERES = (
     PAPER_SPHERE,
     ((-0.5, -2.18), 0.11),  # active at the answer
@@ -87,6 +88,7 @@ class Settings:
         rounds: Interleaved rounds (each case runs calls/rounds calls per round).
         warmup: Untimed calls per case before the first round (and warmup/10 before each round).
         check_states: States on which each peer's answer is compared with ours.
+        count_steps: Env steps of each env case's untimed pass that counts its physics steps.
         quick: The tiny mode of the test.
     """
 
@@ -96,6 +98,7 @@ class Settings:
     rounds: int = 5
     warmup: int = 200
     check_states: int = 12
+    count_steps: int = 1000
     quick: bool = False
 
 
@@ -385,180 +388,6 @@ def our_cases(model: mujoco.MjModel, problems: dict[str, Problem]) -> list[Case]
     return cases
 
 
-class EnvStepCase:
-    """``env.step`` of ``mjcbf/TwoLinkArm-v0`` (as ``gym.make`` returns it), raw or wrapped.
-
-    The nominal action is the README's stiff PD towards r = [−π/2, 0] (the tip at the obstacle's
-    centre), computed outside the timed call; each round starts from the paper scenario, so the
-    filter is inactive on the approach and active while it holds the tip on the boundary.
-    """
-
-    def __init__(self, wrapper: str | None, shield: str = "off", policy: str = "pd") -> None:
-        import gymnasium as gym
-
-        import mjcbf
-        from mjcbf.safety.controllers import PDController
-
-        env = gym.make(mjcbf.ENV_ID)
-        if wrapper is not None:
-            env = mjcbf.SafeActionWrapper(
-                env,
-                obstacles=_spheres((PAPER_SPHERE,)),
-                time_headway=TAU_D,
-                alpha=ALPHA,
-                discretization=wrapper,
-                shield=shield,
-            )
-        self.env, self.wrapped = env, wrapper is not None
-        base: Any = env.unwrapped
-        self._data = base.data
-        self._pd = PDController(base.model, reference=(-math.pi / 2, 0.0), kp=4.0, kd=2.0)
-        self.policy = policy
-        # "random": an untrained RL policy, a fresh uniform action per step (the same sequence
-        # for every case: seed 0), from the env's own random starts
-        self._random = np.random.default_rng(0).uniform(-1.0, 1.0, (RANDOM_ACTIONS, base.model.nu))
-        self._k = 0
-        self._action = np.zeros(base.model.nu)
-        self.steps = 0
-        self.active = 0
-        self.cost = 0.0
-        self.reset()
-
-    def reset(self) -> None:
-        if self.policy == "random":
-            self.env.reset(seed=self._k)
-        else:
-            self.env.reset(seed=0, options={"scenario": "paper"})
-        self._next_action()
-
-    def _next_action(self) -> None:
-        if self.policy == "random":
-            self._action = self._random[self._k % RANDOM_ACTIONS]
-            self._k += 1
-        else:
-            self._action = np.clip(self._pd(self._data), -1.0, 1.0)
-
-    def step(self) -> None:
-        _, _, terminated, truncated, info = self.env.step(self._action)
-        self.steps += 1
-        self.cost += float(info["cost"])
-        if self.wrapped:
-            self.active += int(info["cbf"]["active"])
-        if terminated or truncated:
-            self.reset()
-            return
-        self._next_action()
-
-
-ENV_POLICIES = {  # what EnvStepCase's policies are, for results.json
-    "pd": "PD kp=4, kd=2 to r=[-pi/2, 0], untimed",
-    "random": "uniform in [-1, 1] per step (seed 0), from the env's random resets",
-}
-
-
-def env_cases() -> tuple[list[Case], list[EnvStepCase]]:
-    """Raw and wrapped ``env.step``: with the PD, sampled without and with the braking shield
-    (the wrapper's default under ctrl bounds) and continuous; with random actions, raw and the
-    default."""
-    cases, envs = [], []
-    for key, label, wrapper, shield, policy in (
-        ("env_step_raw", "env.step, TwoLinkArm-v0 raw", None, "off", "pd"),
-        (
-            "env_step_wrapped",
-            "env.step, SafeActionWrapper (sampled, no shield)",
-            "sampled",
-            "off",
-            "pd",
-        ),
-        (
-            "env_step_wrapped_shield",
-            "env.step, SafeActionWrapper (sampled + braking shield, default)",
-            "sampled",
-            "on",
-            "pd",
-        ),
-        (
-            "env_step_wrapped_continuous",
-            "env.step, SafeActionWrapper (continuous)",
-            "continuous",
-            "off",
-            "pd",
-        ),
-        (
-            "env_step_raw_random",
-            "env.step, TwoLinkArm-v0 raw, random actions",
-            None,
-            "off",
-            "random",
-        ),
-        (
-            "env_step_wrapped_shield_random",
-            "env.step, SafeActionWrapper (default), random actions",
-            "sampled",
-            "on",
-            "random",
-        ),
-    ):
-        env = EnvStepCase(wrapper, shield, policy)
-        info = {"wrapper": wrapper, "shield": shield, "nominal": ENV_POLICIES[policy]}
-        cases.append(Case(key, label, "env", env.step, info=info, before_round=env.reset))
-        envs.append(env)
-    return cases, envs
-
-
-# --- processes: gymnasium.make_vec(..., "async") ----------------------------------------------
-
-VECTOR_WORKERS = (1, 2)  # sub-envs (worker processes) of the async vector env
-VECTOR_SECONDS = 8.0  # [s] of wall time per worker count
-VECTOR_TARGET = 1.7  # issue 13: throughput of 2 workers / 1 worker, nothing else running
-
-
-def _vector_safe_arm(env: Any) -> Any:
-    """The wrapper each async worker builds around its sub-env (default filter: sampled +
-    braking shield, against the env's own obstacle)."""
-    import mjcbf
-
-    return mjcbf.SafeActionWrapper(env, obstacles=_spheres((PAPER_SPHERE,)))
-
-
-def vector_throughput(seconds: float) -> dict[str, Any]:
-    """Env steps per second of ``gymnasium.make_vec(ENV_ID, n, vectorization_mode="async",
-    wrappers=[SafeActionWrapper])`` with the default filter in every sub-env, for n = 1 and 2
-    workers: random actions (seed 0) from the env's random resets (autoreset), ``seconds`` of
-    wall time per n after 50 untimed vector steps. The ratio is the issue's "2 workers / 1"."""
-    import gymnasium as gym
-
-    import mjcbf
-
-    rates: dict[str, float] = {}
-    for n in VECTOR_WORKERS:
-        envs = gym.make_vec(
-            mjcbf.ENV_ID, n, vectorization_mode="async", wrappers=[_vector_safe_arm]
-        )
-        try:
-            envs.reset(seed=0)
-            actions = np.random.default_rng(0).uniform(-1.0, 1.0, (RANDOM_ACTIONS, n, 2))
-            for k in range(50):
-                envs.step(actions[k])
-            steps, tic = 0, time.perf_counter()
-            while time.perf_counter() - tic < seconds:
-                envs.step(actions[(50 + steps) % RANDOM_ACTIONS])
-                steps += 1
-            rates[str(n)] = steps * n / (time.perf_counter() - tic)
-        finally:
-            envs.close()
-    ratio = rates["2"] / rates["1"]
-    return {
-        "label": 'gymnasium.make_vec(TwoLinkArm-v0, n, vectorization_mode="async", '
-        "wrappers=[SafeActionWrapper]), default filter, random actions",
-        "seconds_per_n": seconds,
-        "env_steps_per_s": rates,
-        "ratio_2_over_1": ratio,
-        "target": VECTOR_TARGET,
-        "met": ratio >= VECTOR_TARGET,
-    }
-
-
 # --- ratios and targets -----------------------------------------------------------------------
 
 
@@ -579,8 +408,6 @@ class Target:
     official: bool = True  # one of the issue's targets; else the same threshold, for information
     alternatives: tuple[str, ...] = ()
 
-
-RANDOM_ACTIONS = 100_000  # the random-action cases cycle through this many
 
 TARGETS = (
     Target(
@@ -632,6 +459,14 @@ TARGETS = (
         "<=",
         3.0,
         official=False,
+    ),
+    Target(
+        "arm7_wrapped_vs_raw_step",
+        "Arm7-v0 wrapped step (whole body, the default) <= 5x the raw step (issue 13)",
+        "env_step_arm7_wrapped",
+        "env_step_arm7_raw",
+        "<=",
+        5.0,
     ),
     Target(
         "wrapped_continuous_vs_raw_step",
@@ -711,10 +546,9 @@ def compute_ratios(medians: dict[str, float], cases: Sequence[Case]) -> list[dic
             add("vs_floor", case.key, "floor")
         elif case.group == "peer":
             add("peer_over_ours", case.key, f"filter_{case.problem}")
-        elif case.group == "env" and case.key not in ("env_step_raw", "env_step_raw_random"):
-            # each policy's wrapped step over the raw step under the same policy
-            raw = "env_step_raw_random" if case.key.endswith("_random") else "env_step_raw"
-            add("vs_raw_step", case.key, raw)
+        elif case.group == "env" and "raw" in case.info:
+            # each wrapped step over the raw step of the same task and policy
+            add("vs_raw_step", case.key, case.info["raw"])
     return out
 
 
@@ -802,6 +636,40 @@ def _target_label(t: dict[str, Any]) -> str:
     return label
 
 
+def _physics_lines(results: dict[str, Any]) -> list[str]:
+    """The section on the physics steps of the wrapper's own simulations (``envstep``)."""
+    physics = results.get("physics") or []
+    if not physics:
+        return []
+    labels = {c["key"]: c["label"] for c in results["cases"]}
+    steps = results["settings"]["count_steps"]
+    lines = [
+        "",
+        "## What the wrapper's own simulations cost",
+        "",
+        "The default filter checks its answer on MuJoCo's own integrator: the sampled-data "
+        "condition simulates the coming control period (nu + 1 times while it acts, to "
+        "linearize), and the braking shield simulates braking to rest from the state the answer "
+        "leads to (`docs/torque_limits.md`). Their `mj_step` physics "
+        f"steps were counted on an untimed pass of {steps} env steps per case (`mujoco.mj_step` "
+        "wrapped), less those of the raw env under the same policy, and priced at this run's "
+        "median `mj_step` of the task's model. Whatever the code around these simulations, the "
+        "wrapped step cannot cost less than 1 + n · mj_step / raw step.",
+        "",
+        "| case | physics steps per env step: wrapped (raw) | the wrapper's own, n | "
+        "least wrapped / raw | measured |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for p in physics:
+        lines.append(
+            f"| {labels[p['case']]} | {p['physics_steps_per_env_step']:.1f} "
+            f"({p['raw_physics_steps_per_env_step']:.0f}) | "
+            f"{p['filter_physics_steps_per_env_step']:.1f} | {p['least_ratio']:.3g} | "
+            f"{p['ratio']:.3g} |"
+        )
+    return lines
+
+
 def render_markdown(results: dict[str, Any]) -> str:
     """results.md: the machine, the table of medians and ratios, the targets, agreement, skips."""
     m = results["machine"]
@@ -857,6 +725,7 @@ def render_markdown(results: dict[str, Any]) -> str:
             f"{rates['1']:.0f}), >= {vector['target']:g} | {vector['ratio_2_over_1']:.3g} | "
             f"{'**met**' if vector['met'] else '**not met**'} |"
         )
+    lines += _physics_lines(results)
     lines += [
         "",
         "## Agreement with our answer",
@@ -918,6 +787,12 @@ def print_summary(results: dict[str, Any]) -> None:
         value = "   –  " if t["value"] is None else f"{t['value']:6.3g}"
         met = "skipped" if t["met"] is None else ("met" if t["met"] else "NOT MET")
         print(f"  {_target_label(t):<92} {value}  {met}")
+    for p in results.get("physics") or []:
+        print(
+            f"  {p['case']}: {p['filter_physics_steps_per_env_step']:.1f} physics steps of the "
+            f"wrapper's own per env step: wrapped / raw >= {p['least_ratio']:.3g} "
+            f"(measured {p['ratio']:.3g})"
+        )
     bad = [a for a in results["agreement"] if not a["agrees"]]
     for a in bad:
         diff = f"{a['max_abs_diff']:.2e} (> {AGREEMENT_TOL:g})"
@@ -955,6 +830,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
             rounds=2,
             warmup=10,
             check_states=2,
+            count_steps=20,
             quick=True,
         )
         if getattr(args, "quick", False)
@@ -970,6 +846,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
         rounds=rounds,
         warmup=base.warmup,
         check_states=base.check_states,
+        count_steps=base.count_steps,
         quick=base.quick,
     )
 
@@ -1010,7 +887,7 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
     problems = make_problems(model)
     if progress:
         print("setting up cases ...", file=sys.stderr, flush=True)
-    cases = mujoco_cases(model) + our_cases(model, problems)
+    cases = [*mujoco_cases(model), envstep.arm7_step_case(Case), *our_cases(model, problems)]
     agreement: list[dict[str, Any]] = []
     skipped: list[dict[str, Any]] = []
     peer_module, missing = load_peers() if peers else (None, "--no-peers")
@@ -1019,7 +896,7 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
         cases += peer_cases
     else:
         skipped.append({"key": "peers", "label": "all peers", "reason": missing})
-    e_cases, envs = env_cases()
+    e_cases, envs = envstep.env_cases(Case)
     cases += e_cases
     if progress:
         print(f"timing {len(cases)} cases ...", file=sys.stderr, flush=True)
@@ -1039,16 +916,19 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
             }
         )
     medians = {r["key"]: r["median_us"] for r in records}
+    if progress:
+        print("counting the env cases' physics steps ...", file=sys.stderr, flush=True)
+    counts = envstep.count_all(envs, [c.key for c in e_cases], settings.count_steps)
     for env, case in zip(envs, e_cases, strict=True):
         record = next(r for r in records if r["key"] == case.key)
-        record["info"]["steps_including_warmup"] = env.steps
+        record["info"]["steps_including_warmup"] = env.steps  # and the counting pass
         record["info"]["cost_steps"] = env.cost
+        record["info"]["physics_steps_per_env_step"] = counts[case.key]
         if env.wrapped:
             record["info"]["filter_active_fraction"] = env.active / max(1, env.steps)
-
     if progress:
         print("timing make_vec(async) with 1 and 2 workers ...", file=sys.stderr, flush=True)
-    vector = vector_throughput(0.5 if settings.quick else VECTOR_SECONDS)
+    vector = envstep.vector_throughput(0.5 if settings.quick else envstep.VECTOR_SECONDS)
     answers = {}
     for key, problem in problems.items():
         data = state_data(problem.cbf.model, Q0, QD0)
@@ -1095,6 +975,7 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
             "rounds": settings.rounds,
             "warmup": settings.warmup,
             "check_states": settings.check_states,
+            "count_steps": settings.count_steps,
             "quick": settings.quick,
             "timer": "time.perf_counter_ns around each call",
             "gc_disabled_during_timing": True,
@@ -1113,6 +994,7 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
         "cases": records,
         "ratios": compute_ratios(medians, cases),
         "targets": evaluate_targets(medians, skipped, settings.quick),
+        "physics": envstep.physics_bounds(counts, medians),
         "vector": vector,
         "agreement": agreement,
         "skipped": skipped,
