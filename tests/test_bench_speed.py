@@ -15,6 +15,7 @@ from typing import Any
 
 import pytest
 
+import mjcbf
 from mjcbf.bench import envstep, speed
 from mjcbf.bench.options import fresh_folder
 from mjcbf.cli import main
@@ -94,7 +95,9 @@ def test_every_ratio_is_finite_and_positive(quick_run: tuple[Path, dict[str, Any
         assert r["value"] == pytest.approx(medians[r["numerator"]] / medians[r["denominator"]])
     # every non-floor case has its ratio (to the floor, to our filter, or to the raw step)
     with_ratio = {r["numerator"] for r in results["ratios"]}
-    assert keys - {"floor"} - RAW_CASES <= with_ratio
+    # mj_step_arm7 times another model than the floor's: no ratio
+    assert keys - {"floor", "mj_step_arm7"} - RAW_CASES <= with_ratio
+    assert "mj_step_arm7" not in with_ratio
     raw_of = {
         r["numerator"]: r["denominator"] for r in results["ratios"] if r["kind"] == "vs_raw_step"
     }
@@ -220,12 +223,12 @@ def test_a_broken_peer_file_is_a_skip_with_its_reason(tmp_path: Path) -> None:
     assert "mjcbf_speed_peers" not in sys.modules  # no half-loaded module left behind
 
 
-def test_the_wrappers_physics_steps_are_counted_and_bound_the_ratio(
+def test_the_wrappers_physics_steps_are_counted_and_priced(
     quick_run: tuple[Path, dict[str, Any], int],
 ) -> None:
     """Each raw env makes its frame skip of physics steps per env step (1 on the arm, 10 on
-    Arm7); the default wrapper adds its own simulations; the least ratio is 1 + n T_step / T_raw
-    from this run's medians, and no measured ratio is below it."""
+    Arm7); the default wrapper adds its own simulations, the continuous one none; the physics
+    alone give 1 + n min(mj_step) / mean(raw step), from this run's own numbers."""
     out, results, _ = quick_run
     cases = {c["key"]: c for c in results["cases"]}
     assert cases["env_step_raw"]["info"]["physics_steps_per_env_step"] == 1.0
@@ -238,22 +241,53 @@ def test_the_wrappers_physics_steps_are_counted_and_bound_the_ratio(
         assert n == pytest.approx(
             p["physics_steps_per_env_step"] - p["raw_physics_steps_per_env_step"]
         )
-        assert p["least_ratio"] == pytest.approx(1.0 + n * step["median_us"] / raw["median_us"])
-        assert p["ratio"] == pytest.approx(cases[key]["median_us"] / raw["median_us"])
+        assert p["physics_ratio"] == pytest.approx(1.0 + n * step["min_us"] / raw["mean_us"])
+        assert p["ratio"] == pytest.approx(cases[key]["mean_us"] / raw["mean_us"])
     assert physics["env_step_wrapped_continuous"]["filter_physics_steps_per_env_step"] == 0.0
     for key in ("env_step_wrapped_shield", "env_step_arm7_wrapped"):
         assert physics[key]["filter_physics_steps_per_env_step"] >= 1.0  # the period, at least
+    assert physics["env_step_arm7_wrapped"]["mj_step_case"] == "mj_step_arm7"
     assert "## What the wrapper's own simulations cost" in (out / "results.md").read_text(
         encoding="utf-8"
     )
 
 
-def test_counting_physics_steps_counts_nstep_and_restores_mj_step() -> None:
+class _Stepper:
+    """A stand-in case: each step is ``nstep`` physics steps in one ``mj_step`` call (as
+    Gymnasium's ``MujocoEnv`` steps), or raises."""
+
+    def __init__(self, nstep: int, fail: bool = False) -> None:
+        import mujoco
+
+        self.model = mujoco.MjModel.from_xml_string(
+            "<mujoco><worldbody><body><joint/><geom size='.1'/></body></worldbody></mujoco>"
+        )
+        self.data = mujoco.MjData(self.model)
+        self.nstep, self.fail = nstep, fail
+
+    def step(self) -> None:
+        import mujoco
+
+        mujoco.mj_step(self.model, self.data, nstep=self.nstep)
+        if self.fail:
+            raise RuntimeError("a step that fails")
+
+    def reset(self) -> None:
+        self.data.time = 0.0
+
+
+def test_counting_physics_steps_sums_nstep_and_restores_mj_step() -> None:
     import mujoco
 
     before = mujoco.mj_step
-    raw = envstep.EnvStepCase(None, policy="random", task=envstep.ARM7_ENV)
-    assert envstep.count_physics_steps(raw, 3) == 30  # frame_skip 10, by nstep or one by one
+    assert envstep.count_physics_steps(_Stepper(5), 2) == 10
     assert mujoco.mj_step is before
-    arm = envstep.EnvStepCase(None, policy="random")
-    assert envstep.count_physics_steps(arm, 4) == 4
+    with pytest.raises(RuntimeError, match="a step that fails"):
+        envstep.count_physics_steps(_Stepper(1, fail=True), 3)
+    assert mujoco.mj_step is before
+    # a pass like the timed rounds: the untimed steps are not counted
+    assert envstep.count_like_timing(_Stepper(3), [(2, 4), (1, 6)]) == 3.0
+    arm7 = envstep.EnvStepCase(None, policy="random", task=mjcbf.ARM7_ENV_ID)
+    assert envstep.count_physics_steps(arm7, 3) == 30  # its frame skip, 10
+    with pytest.raises(ValueError, match="'pd' is the arm's"):
+        envstep.EnvStepCase(None, policy="pd", task=mjcbf.ARM7_ENV_ID)

@@ -97,6 +97,8 @@ def test_the_time_budget_starts_its_clock_when_the_first_run_may_start() -> None
     clock = iter([100.0, 101.5, 102.5])
     budget = rl.TimeBudget(2.0, clock=lambda: next(clock))
     assert [budget(), budget(), budget()] == [True, True, False]
+    first = rl.TimeBudget(1e-9, clock=iter([5.0, 5.1]).__next__)
+    assert [first(), first()] == [True, False]  # the first run starts, whatever S is
     assert rl.TimeBudget(None)() is True
 
 

@@ -1,60 +1,62 @@
-"""The env-step side of ``mjcbf bench speed``: ``env.step`` raw and wrapped, what the wrapper's
-own simulations cost in physics steps, and the async vector env's throughput.
+"""The env-step side of ``mjcbf bench speed``: ``env.step`` raw and wrapped, the physics steps
+of the wrapper's own simulations, and the async vector env's throughput.
 
 - :class:`EnvStepCase`: one ``env.step`` callable, raw or behind ``SafeActionWrapper``, on
-  ``mjcbf/TwoLinkArm-v0`` (the README's PD or random actions) or ``mjcbf/Arm7-v0`` (random
-  servo targets, the whole-body filter of the any-robot issue against its box).
-- :func:`count_physics_steps`: the ``mj_step`` physics steps that a case makes per env step,
-  counted (not timed) on an untimed pass. The wrapper's simulations (the sampled-data condition's
-  one-period predictions and the braking shield's rollouts, ``docs/torque_limits.md``) are what
-  its guarantee rests on. Counted, and priced at the run's own median ``mj_step``, they bound the
-  wrapped / raw ratio from below for any code that runs them: ``1 + n T_step / T_raw``
-  (:func:`physics_bounds`).
+  ``mjcbf/TwoLinkArm-v0`` (against its own obstacle, the wrapper's defaults; the README's PD or
+  random actions) or ``mjcbf/Arm7-v0`` (random servo targets; the whole-body filter of the
+  wholebody suite, link1's subtree against the box).
+- :func:`count_physics_steps` and :func:`count_like_timing`: the ``mj_step`` physics steps that a
+  case makes per env step, counted on an untimed pass that repeats the timed rounds (reset,
+  warm-up, as many steps as were timed). The wrapper's simulations (the sampled-data
+  condition's one-period predictions and the braking shield's rollouts,
+  ``docs/torque_limits.md``) are what its guarantee rests on. Priced at the least time measured
+  for one ``mj_step``, they give :func:`physics_bounds`: the ratio of mean times that
+  single-threaded code running the same simulations, and nothing else, would have.
 - :func:`vector_throughput`: ``gymnasium.make_vec(..., "async")`` with 1 and 2 workers.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple, Protocol
 from unittest import mock
 
 import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from mjcbf import ARM7_ENV_ID, ENV_ID
+
 Array = NDArray[np.float64]
 
 RANDOM_ACTIONS = 100_000  # the random-action cases cycle through this many
-ARM_ENV, ARM7_ENV = "mjcbf/TwoLinkArm-v0", "mjcbf/Arm7-v0"
 ENV_POLICIES = {  # what EnvStepCase's policies are, for results.json
     "pd": "PD kp=4, kd=2 to r=[-pi/2, 0], untimed",
     "random": "uniform in [-1, 1] per step (seed 0), from the env's random resets",
     "random_targets": "servo targets uniform in the ctrlrange per step (seed 0), from the env's "
     "random resets (the box placed anew)",
 }
-# the wrapper of each task: (obstacles, keyword arguments) made by _wrap
-ARM_SPHERE = ((0.0, -2.0), 0.2)  # the paper's obstacle: centre [m], radius [m]
-# (τ_d [s], γ of α(h̃) = γ h̃ [1/s]) of each task's wrapper: the paper's, docs/wholebody.md's
-FILTER_OF = {ARM_ENV: (1.8, 1.0), ARM7_ENV: (0.2, 10.0)}
 
 
 def _wrap(env: Any, task: str, discretization: str, shield: str) -> Any:
-    """``SafeActionWrapper`` of the task: the paper's sphere at the arm's end effector, or the
-    Arm7 box against every collision geom of link1 and below."""
+    """``SafeActionWrapper`` of the task: the arm's end effector against the env's own obstacle
+    (the paper's sphere) with the wrapper's defaults, or, on Arm7, every collision geom of
+    link1's subtree against the box with the wholebody suite's τ_d and α."""
     import mjcbf
-    from mjcbf.safety.barriers import Sphere
+    from mjcbf.bench import wholebody
 
-    tau_d, gamma = FILTER_OF[task]
-    options: dict[str, Any] = {"discretization": discretization, "shield": shield}
-    if task == ARM_ENV:
-        (centre, radius) = ARM_SPHERE
-        obstacles = [Sphere(center=centre, radius=radius)]
-        return mjcbf.SafeActionWrapper(env, obstacles, None, tau_d, gamma, **options)
-    robot = mjcbf.Subtree("link1")
+    if task == ENV_ID:
+        obstacles = env.unwrapped.obstacles
+        return mjcbf.SafeActionWrapper(env, obstacles, discretization=discretization, shield=shield)
     return mjcbf.SafeActionWrapper(
-        env, [mjcbf.Geom("obstacle")], None, tau_d, gamma, robot=robot, **options
+        env,
+        [mjcbf.Geom("obstacle")],
+        robot=mjcbf.Subtree("link1"),
+        time_headway=wholebody.TIME_HEADWAY,
+        alpha=wholebody.ALPHA,
+        discretization=discretization,
+        shield=shield,
     )
 
 
@@ -71,8 +73,8 @@ class EnvStepCase:
     Args:
         wrapper: The wrapper's ``discretization`` ("sampled", "continuous") or None: raw.
         shield: The wrapper's ``shield`` ("on", "off", "auto").
-        policy: "pd" or "random".
-        task: ``ARM_ENV`` or ``ARM7_ENV``.
+        policy: "pd" (``mjcbf.ENV_ID`` only) or "random".
+        task: ``mjcbf.ENV_ID`` or ``mjcbf.ARM7_ENV_ID``.
     """
 
     def __init__(
@@ -80,13 +82,14 @@ class EnvStepCase:
         wrapper: str | None,
         shield: str = "off",
         policy: str = "pd",
-        task: str = ARM_ENV,
+        task: str = ENV_ID,
     ) -> None:
         import gymnasium as gym
 
-        import mjcbf  # noqa: F401  (registers the env ids)
         from mjcbf.safety.controllers import PDController
 
+        if policy not in ("pd", "random") or (policy == "pd" and task != ENV_ID):
+            raise ValueError(f"policy {policy!r} on {task}: 'pd' is the arm's, 'random' any")
         env = gym.make(task)
         if wrapper is not None:
             env = _wrap(env, task, wrapper, shield)
@@ -138,11 +141,11 @@ class EnvStepCase:
 
 # (key, label, task, discretization or None, shield, policy, the raw case of the same policy)
 ENV_CASES = (
-    ("env_step_raw", "env.step, TwoLinkArm-v0 raw", ARM_ENV, None, "off", "pd", ""),
+    ("env_step_raw", "env.step, TwoLinkArm-v0 raw", ENV_ID, None, "off", "pd", ""),
     (
         "env_step_wrapped",
         "env.step, SafeActionWrapper (sampled, no shield)",
-        ARM_ENV,
+        ENV_ID,
         "sampled",
         "off",
         "pd",
@@ -151,7 +154,7 @@ ENV_CASES = (
     (
         "env_step_wrapped_shield",
         "env.step, SafeActionWrapper (sampled + braking shield, default)",
-        ARM_ENV,
+        ENV_ID,
         "sampled",
         "on",
         "pd",
@@ -160,7 +163,7 @@ ENV_CASES = (
     (
         "env_step_wrapped_continuous",
         "env.step, SafeActionWrapper (continuous)",
-        ARM_ENV,
+        ENV_ID,
         "continuous",
         "off",
         "pd",
@@ -169,7 +172,7 @@ ENV_CASES = (
     (
         "env_step_raw_random",
         "env.step, TwoLinkArm-v0 raw, random actions",
-        ARM_ENV,
+        ENV_ID,
         None,
         "off",
         "random",
@@ -178,7 +181,7 @@ ENV_CASES = (
     (
         "env_step_wrapped_shield_random",
         "env.step, SafeActionWrapper (default), random actions",
-        ARM_ENV,
+        ENV_ID,
         "sampled",
         "on",
         "random",
@@ -187,7 +190,7 @@ ENV_CASES = (
     (
         "env_step_arm7_raw",
         "env.step, Arm7-v0 raw, random servo targets",
-        ARM7_ENV,
+        ARM7_ENV_ID,
         None,
         "off",
         "random",
@@ -196,7 +199,7 @@ ENV_CASES = (
     (
         "env_step_arm7_wrapped",
         "env.step, Arm7-v0 + whole-body SafeActionWrapper (default), random servo targets",
-        ARM7_ENV,
+        ARM7_ENV_ID,
         "sampled",
         "auto",
         "random",
@@ -205,54 +208,64 @@ ENV_CASES = (
 )
 RAW_OF = {key: raw for key, *_, raw in ENV_CASES if raw}  # wrapped case -> its raw case
 TASK_OF = {key: task for key, _, task, *_ in ENV_CASES}
-# the median mj_step of each task's model: the speed benchmark's case keys (mujoco_cases)
-MJ_STEP_OF = {ARM_ENV: "mj_step_rk4", ARM7_ENV: "mj_step_arm7"}
+# the speed benchmark's mj_step case of each task's model (speed.mujoco_cases, arm7_mj_step)
+MJ_STEP_OF = {ENV_ID: "mj_step_rk4", ARM7_ENV_ID: "mj_step_arm7"}
 
 
-def env_cases(case_type: Any) -> tuple[list[Any], list[EnvStepCase]]:
-    """``case_type`` (the speed benchmark's ``Case``) for every entry of ``ENV_CASES``, and the
-    ``EnvStepCase`` behind each."""
-    cases, envs = [], []
+class EnvCase(NamedTuple):
+    """One entry of ``ENV_CASES``, built: its key, label, the case and what results.json says of
+    it (task, wrapper, shield, nominal policy and, when wrapped, the raw case of its ratio)."""
+
+    key: str
+    label: str
+    env: EnvStepCase
+    info: dict[str, Any]
+
+
+def env_cases() -> list[EnvCase]:
+    """Every entry of ``ENV_CASES``, built."""
+    cases = []
     for key, label, task, wrapper, shield, policy, raw in ENV_CASES:
         env = EnvStepCase(wrapper, shield, policy, task)
-        nominal = ENV_POLICIES["random_targets" if task == ARM7_ENV else policy]
+        nominal = ENV_POLICIES["random_targets" if task == ARM7_ENV_ID else policy]
         info = {"task": task, "wrapper": wrapper, "shield": shield, "nominal": nominal}
         if raw:
             info["raw"] = raw
-        cases.append(case_type(key, label, "env", env.step, info=info, before_round=env.reset))
-        envs.append(env)
-    return cases, envs
+        cases.append(EnvCase(key, label, env, info))
+    return cases
 
 
-def arm7_step_case(case_type: Any) -> Any:
-    """One ``mj_step`` of Arm7-v0's model (Euler, 2 ms) from a reset state (info: the price of
-    the wrapper's physics steps on that task)."""
+def arm7_mj_step() -> tuple[Callable[[], None], Callable[[], None]]:
+    """(one ``mj_step`` of Arm7-v0's model (Euler, 2 ms), the reset to the state it starts from,
+    a reset of the env): the price of a physics step of the wrapper's on that task."""
     import gymnasium as gym
 
-    import mjcbf  # noqa: F401  (registers the env ids)
-
-    base: Any = gym.make(ARM7_ENV).unwrapped
+    base: Any = gym.make(ARM7_ENV_ID).unwrapped
     base.reset(seed=0)
     model, data = base.model, base.data
-    start = np.zeros(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_INTEGRATION))
-    mujoco.mj_getState(model, data, start, mujoco.mjtState.mjSTATE_INTEGRATION)
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    start = np.zeros(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, start, spec)
 
-    def reset_step() -> None:
-        mujoco.mj_setState(model, data, start, mujoco.mjtState.mjSTATE_INTEGRATION)
+    def reset() -> None:
+        mujoco.mj_setState(model, data, start, spec)
         mujoco.mj_forward(model, data)
 
-    return case_type(
-        MJ_STEP_OF[ARM7_ENV],
-        "mj_step, Arm7-v0 (Euler 2 ms) (info)",
-        "mujoco",
-        lambda: mujoco.mj_step(model, data),
-        before_round=reset_step,
-    )
+    return (lambda: mujoco.mj_step(model, data)), reset
 
 
-def count_physics_steps(case: EnvStepCase, env_steps: int) -> int:
+class Stepped(Protocol):
+    """What the counts need of a case: ``step`` (one env step) and ``reset``."""
+
+    def step(self) -> None: ...
+
+    def reset(self) -> None: ...
+
+
+def count_physics_steps(case: Stepped, env_steps: int) -> int:
     """``mj_step`` physics steps (``nstep`` summed) made in ``env_steps`` calls of
-    ``case.step``, counted by wrapping ``mujoco.mj_step`` for the pass (untimed; restored)."""
+    ``case.step``, counted by wrapping ``mujoco.mj_step`` for the pass (restored after it, also
+    when a step raises)."""
     count = 0
     step = mujoco.mj_step
 
@@ -267,17 +280,34 @@ def count_physics_steps(case: EnvStepCase, env_steps: int) -> int:
     return count
 
 
-def physics_bounds(counts: dict[str, float], medians: dict[str, float]) -> list[dict[str, Any]]:
-    """Per wrapped case: the wrapper's own physics steps per env step (its count less its raw
-    case's, same policy) and the least wrapped / raw ratio they allow,
-    1 + n · median(mj_step) / median(raw step)."""
+def count_like_timing(case: Stepped, rounds: Sequence[tuple[int, int]]) -> float:
+    """Mean physics steps per env step over a pass that repeats the timed rounds, given as
+    (untimed, timed) calls: per round a reset, the untimed steps, then the counted ones."""
+    steps = count = 0
+    for untimed, timed in rounds:
+        case.reset()
+        for _ in range(untimed):
+            case.step()
+        count += count_physics_steps(case, timed)
+        steps += timed
+    return count / max(steps, 1)
+
+
+def physics_bounds(
+    counts: dict[str, float], stats: dict[str, dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """Per wrapped case: the wrapper's own physics steps per env step, n (its count less its raw
+    case's, same policy), and ``physics_ratio`` = 1 + n · min(mj_step) / mean(raw step), the
+    ratio of mean times of a wrapper that did nothing but these physics steps, each as fast as
+    the fastest ``mj_step`` measured; next to ``ratio``, the measured mean(wrapped) / mean(raw)
+    (means, not medians: times per env step add up in the mean)."""
     out: list[dict[str, Any]] = []
     for key, raw in RAW_OF.items():
         step_key = MJ_STEP_OF[TASK_OF[key]]
-        if key not in counts or raw not in counts or not {key, raw, step_key} <= set(medians):
+        if key not in counts or raw not in counts or not {key, raw, step_key} <= set(stats):
             continue
         extra = counts[key] - counts[raw]
-        bound = 1.0 + extra * medians[step_key] / medians[raw]
+        raw_mean = stats[raw]["mean_us"]
         out.append(
             {
                 "case": key,
@@ -286,21 +316,11 @@ def physics_bounds(counts: dict[str, float], medians: dict[str, float]) -> list[
                 "physics_steps_per_env_step": counts[key],
                 "raw_physics_steps_per_env_step": counts[raw],
                 "filter_physics_steps_per_env_step": extra,
-                "least_ratio": bound,
-                "ratio": medians[key] / medians[raw],
+                "physics_ratio": 1.0 + extra * stats[step_key]["min_us"] / raw_mean,
+                "ratio": stats[key]["mean_us"] / raw_mean,
             }
         )
     return out
-
-
-def count_all(envs: Sequence[EnvStepCase], keys: Sequence[str], env_steps: int) -> dict[str, float]:
-    """Mean ``mj_step`` physics steps per env step of every case (:func:`count_physics_steps`
-    over ``env_steps`` steps, after which each case resets)."""
-    counts: dict[str, float] = {}
-    for key, env in zip(keys, envs, strict=True):
-        env.reset()
-        counts[key] = count_physics_steps(env, env_steps) / env_steps
-    return counts
 
 
 # --- processes: gymnasium.make_vec(..., "async") ----------------------------------------------
@@ -313,21 +333,19 @@ VECTOR_TARGET = 1.7  # issue 13: throughput of 2 workers / 1 worker, nothing els
 def _vector_safe_arm(env: Any) -> Any:
     """The wrapper each async worker builds around its sub-env (default filter: sampled +
     braking shield, against the env's own obstacle)."""
-    return _wrap(env, ARM_ENV, "sampled", "auto")
+    return _wrap(env, ENV_ID, "sampled", "auto")
 
 
 def vector_throughput(seconds: float) -> dict[str, Any]:
-    """Env steps per second of ``gymnasium.make_vec(ARM_ENV, n, vectorization_mode="async",
+    """Env steps per second of ``gymnasium.make_vec(mjcbf.ENV_ID, n, vectorization_mode="async",
     wrappers=[SafeActionWrapper])`` with the default filter in every sub-env, for n = 1 and 2
     workers: random actions (seed 0) from the env's random resets (autoreset), ``seconds`` of
     wall time per n after 50 untimed vector steps. The ratio is the issue's "2 workers / 1"."""
     import gymnasium as gym
 
-    import mjcbf  # noqa: F401  (registers the env ids)
-
     rates: dict[str, float] = {}
     for n in VECTOR_WORKERS:
-        envs = gym.make_vec(ARM_ENV, n, vectorization_mode="async", wrappers=[_vector_safe_arm])
+        envs = gym.make_vec(ENV_ID, n, vectorization_mode="async", wrappers=[_vector_safe_arm])
         try:
             envs.reset(seed=0)
             actions = np.random.default_rng(0).uniform(-1.0, 1.0, (RANDOM_ACTIONS, n, 2))

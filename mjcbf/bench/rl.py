@@ -480,8 +480,9 @@ def _run_local(
 
 class TimeBudget:
     """``--time-budget S`` as ``may_start()``: True at its first call, which starts the clock
-    (when the workers are up: their start-up does not count, so a sitting starts its first
-    runs), then while less than S seconds have passed; always True for S = None."""
+    (when the runner is ready to start a run: the processes started before it do not count,
+    and a sitting always starts its first runs), then while less than S seconds have passed;
+    always True for S = None."""
 
     def __init__(
         self, seconds: float | None, clock: Callable[[], float] = time.perf_counter
@@ -493,6 +494,7 @@ class TimeBudget:
         now = self.clock()
         if self._start is None:
             self._start = now
+            return True
         return self.seconds is None or now - self._start < self.seconds
 
 

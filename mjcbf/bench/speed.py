@@ -1,8 +1,10 @@
 """Time per call of the CBF filter against its MuJoCo floor, other QP solvers and cbfpy.
 
-Everything runs side by side in one process, on the paper's 2-link arm (``mjcbf.envs.build_model``:
-gear 100, ctrlrange [-1, 1], g = 0) at one state where the constraint is active (the tip 0.38 m
-from the obstacle (0, -2) of radius 0.2 m, moving towards it, the nominal ctrl pushing into it).
+Everything runs side by side in one process. The filter cases run on the paper's 2-link arm
+(``mjcbf.envs.build_model``: gear 100, ctrlrange [-1, 1], g = 0) at one state where the
+constraint is active (the tip 0.38 m from the obstacle (0, -2) of radius 0.2 m, moving towards
+it, the nominal ctrl pushing into it); the env-step cases on ``mjcbf/TwoLinkArm-v0`` and
+``mjcbf/Arm7-v0`` (``mjcbf.bench.envstep``).
 Each case is a zero-argument callable timed with ``time.perf_counter_ns`` around every call
 [ns, reported in µs], after a warm-up, in ``--rounds`` interleaved rounds (so that a load change on
 a shared machine hits every case alike), with the garbage collector off while a round is timed (as
@@ -40,6 +42,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from mjcbf import ARM7_ENV_ID
 from mjcbf.bench import envstep, files, machine
 from mjcbf.bench.options import (
     add_output_options,
@@ -53,14 +56,15 @@ Array = NDArray[np.float64]
 
 SCHEMA = "mjcbf.bench.speed/1"
 AGREEMENT_TOL = 1e-5  # [ctrl units] a peer agrees with us when max |u_peer − u_ours| ≤ this
-TAU_D, ALPHA = envstep.FILTER_OF[envstep.ARM_ENV]  # τ_d [s], γ of α(h̃) = γ h̃ [1/s]
+TAU_D = 1.8  # time headway τ_d [s]
+ALPHA = 1.0  # γ of α(h̃) = γ h̃ [1/s]
 
 # The benchmark state: tip ≈ (-0.569, -1.900) m, V ≈ 0.378 m, h̃ ≈ 0.112 m, moving towards the
 # obstacle; the nominal ctrl pushes further in, so the filter must correct it.
 Q0 = (-math.pi / 2 - 0.16, -math.pi / 12)  # [rad]
 QD0 = (0.06, 0.03)  # [rad/s]
 U_NOMINAL = (-0.97, 0.9)  # [ctrl units]; the unbounded answer leaves the box: the box binds in P2
-PAPER_SPHERE = envstep.ARM_SPHERE  # centre [m], radius [m]
+PAPER_SPHERE = ((0.0, -2.0), 0.2)  # centre [m], radius [m]
 EIGHT_SPHERES = (
     PAPER_SPHERE,
     ((-0.5, -2.18), 0.11),  # active at the answer
@@ -88,7 +92,6 @@ class Settings:
         rounds: Interleaved rounds (each case runs calls/rounds calls per round).
         warmup: Untimed calls per case before the first round (and warmup/10 before each round).
         check_states: States on which each peer's answer is compared with ours.
-        count_steps: Env steps of each env case's untimed pass that counts its physics steps.
         quick: The tiny mode of the test.
     """
 
@@ -98,7 +101,6 @@ class Settings:
     rounds: int = 5
     warmup: int = 200
     check_states: int = 12
-    count_steps: int = 1000
     quick: bool = False
 
 
@@ -115,6 +117,7 @@ class Case:
         info: Anything else worth recording (solver, tolerance, ...).
         before_round: Untimed set-up run before each round (e.g. an env reset).
         samples: Call times [ns], filled by :func:`measure`.
+        rounds: (untimed, timed) calls of each round, filled by :func:`measure`.
     """
 
     key: str
@@ -125,6 +128,7 @@ class Case:
     info: dict[str, Any] = field(default_factory=dict)
     before_round: Callable[[], Any] | None = None
     samples: list[int] = field(default_factory=list)
+    rounds: list[tuple[int, int]] = field(default_factory=list)
 
 
 def _time_calls(fn: Callable[[], Any], n: int, deadline_ns: int, at_least: int) -> list[int]:
@@ -175,9 +179,13 @@ def measure(cases: Sequence[Case], settings: Settings, progress: bool = True) ->
             for case in cases:
                 if case.before_round is not None:
                     case.before_round()
-                _time_calls(case.fn, max(1, settings.warmup // 10), time.perf_counter_ns(), 1)
+                warm = _time_calls(
+                    case.fn, max(1, settings.warmup // 10), time.perf_counter_ns(), 1
+                )
                 deadline = time.perf_counter_ns() + budget_ns
-                case.samples.extend(_time_calls(case.fn, per_round, deadline, min_per_round))
+                timed = _time_calls(case.fn, per_round, deadline, min_per_round)
+                case.samples.extend(timed)
+                case.rounds.append((len(warm), len(timed)))
                 bar.update()
 
 
@@ -542,7 +550,7 @@ def compute_ratios(medians: dict[str, float], cases: Sequence[Case]) -> list[dic
             out.append({"kind": kind, "numerator": num, "denominator": den, "value": value})
 
     for case in cases:
-        if case.group in ("mujoco", "ours") and case.key != "floor":
+        if case.group in ("mujoco", "ours") and case.key != "floor" and "model" not in case.info:
             add("vs_floor", case.key, "floor")
         elif case.group == "peer":
             add("peer_over_ours", case.key, f"filter_{case.problem}")
@@ -642,29 +650,31 @@ def _physics_lines(results: dict[str, Any]) -> list[str]:
     if not physics:
         return []
     labels = {c["key"]: c["label"] for c in results["cases"]}
-    steps = results["settings"]["count_steps"]
     lines = [
         "",
         "## What the wrapper's own simulations cost",
         "",
         "The default filter checks its answer on MuJoCo's own integrator: the sampled-data "
-        "condition simulates the coming control period (nu + 1 times while it acts, to "
-        "linearize), and the braking shield simulates braking to rest from the state the answer "
-        "leads to (`docs/torque_limits.md`). Their `mj_step` physics "
-        f"steps were counted on an untimed pass of {steps} env steps per case (`mujoco.mj_step` "
-        "wrapped), less those of the raw env under the same policy, and priced at this run's "
-        "median `mj_step` of the task's model. Whatever the code around these simulations, the "
-        "wrapped step cannot cost less than 1 + n · mj_step / raw step.",
+        "condition simulates the coming control period (once when û passes; nu + 1 times, or "
+        "2 (nu + 1) after a re-linearization, while the filter acts), and the braking shield "
+        "simulates braking to rest from the state the answer leads to (`docs/torque_limits.md`). "
+        "Their `mj_step` physics steps n were counted (`mujoco.mj_step` wrapped) on an untimed "
+        "pass that repeats each case's timed rounds (reset, untimed steps, as many steps as were "
+        "timed), less those of the raw env under the same policy. Priced at the least time "
+        "measured for one `mj_step` of the task's model, they give the ratio of mean times, "
+        "1 + n · min(mj_step) / mean(raw step), of single-threaded code that ran these "
+        "simulations and nothing else; next to it the measured mean(wrapped) / mean(raw step) "
+        "(means: per-step times add up in the mean, not in the median).",
         "",
         "| case | physics steps per env step: wrapped (raw) | the wrapper's own, n | "
-        "least wrapped / raw | measured |",
+        "physics alone: mean / raw | measured: mean / raw |",
         "|---|---:|---:|---:|---:|",
     ]
     for p in physics:
         lines.append(
             f"| {labels[p['case']]} | {p['physics_steps_per_env_step']:.1f} "
             f"({p['raw_physics_steps_per_env_step']:.0f}) | "
-            f"{p['filter_physics_steps_per_env_step']:.1f} | {p['least_ratio']:.3g} | "
+            f"{p['filter_physics_steps_per_env_step']:.1f} | {p['physics_ratio']:.3g} | "
             f"{p['ratio']:.3g} |"
         )
     return lines
@@ -790,8 +800,8 @@ def print_summary(results: dict[str, Any]) -> None:
     for p in results.get("physics") or []:
         print(
             f"  {p['case']}: {p['filter_physics_steps_per_env_step']:.1f} physics steps of the "
-            f"wrapper's own per env step: wrapped / raw >= {p['least_ratio']:.3g} "
-            f"(measured {p['ratio']:.3g})"
+            f"wrapper's own per env step; physics alone {p['physics_ratio']:.3g}x the raw "
+            f"step in the mean, measured {p['ratio']:.3g}x"
         )
     bad = [a for a in results["agreement"] if not a["agrees"]]
     for a in bad:
@@ -830,7 +840,6 @@ def settings_from(args: argparse.Namespace) -> Settings:
             rounds=2,
             warmup=10,
             check_states=2,
-            count_steps=20,
             quick=True,
         )
         if getattr(args, "quick", False)
@@ -846,7 +855,6 @@ def settings_from(args: argparse.Namespace) -> Settings:
         rounds=rounds,
         warmup=base.warmup,
         check_states=base.check_states,
-        count_steps=base.count_steps,
         quick=base.quick,
     )
 
@@ -887,7 +895,16 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
     problems = make_problems(model)
     if progress:
         print("setting up cases ...", file=sys.stderr, flush=True)
-    cases = [*mujoco_cases(model), envstep.arm7_step_case(Case), *our_cases(model, problems)]
+    step, reset = envstep.arm7_mj_step()
+    arm7_step = Case(
+        envstep.MJ_STEP_OF[ARM7_ENV_ID],
+        "mj_step, Arm7-v0 (Euler 2 ms) (info)",
+        "mujoco",
+        step,
+        info={"model": ARM7_ENV_ID},  # another model than the floor's: no ratio to it
+        before_round=reset,
+    )
+    cases = [*mujoco_cases(model), arm7_step, *our_cases(model, problems)]
     agreement: list[dict[str, Any]] = []
     skipped: list[dict[str, Any]] = []
     peer_module, missing = load_peers() if peers else (None, "--no-peers")
@@ -896,7 +913,11 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
         cases += peer_cases
     else:
         skipped.append({"key": "peers", "label": "all peers", "reason": missing})
-    e_cases, envs = envstep.env_cases(Case)
+    built = envstep.env_cases()
+    e_cases = [
+        Case(c.key, c.label, "env", c.env.step, info=c.info, before_round=c.env.reset)
+        for c in built
+    ]
     cases += e_cases
     if progress:
         print(f"timing {len(cases)} cases ...", file=sys.stderr, flush=True)
@@ -916,16 +937,21 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
             }
         )
     medians = {r["key"]: r["median_us"] for r in records}
+    for c, case in zip(built, e_cases, strict=True):
+        record = next(r for r in records if r["key"] == case.key)
+        record["info"]["steps_including_warmup"] = c.env.steps
+        record["info"]["cost_steps"] = c.env.cost
+        if c.env.wrapped:
+            record["info"]["filter_active_fraction"] = c.env.active / max(1, c.env.steps)
     if progress:
         print("counting the env cases' physics steps ...", file=sys.stderr, flush=True)
-    counts = envstep.count_all(envs, [c.key for c in e_cases], settings.count_steps)
-    for env, case in zip(envs, e_cases, strict=True):
-        record = next(r for r in records if r["key"] == case.key)
-        record["info"]["steps_including_warmup"] = env.steps  # and the counting pass
-        record["info"]["cost_steps"] = env.cost
-        record["info"]["physics_steps_per_env_step"] = counts[case.key]
-        if env.wrapped:
-            record["info"]["filter_active_fraction"] = env.active / max(1, env.steps)
+    counts = {
+        case.key: envstep.count_like_timing(c.env, case.rounds)
+        for c, case in zip(built, e_cases, strict=True)
+    }
+    for record in records:
+        if record["key"] in counts:
+            record["info"]["physics_steps_per_env_step"] = counts[record["key"]]
     if progress:
         print("timing make_vec(async) with 1 and 2 workers ...", file=sys.stderr, flush=True)
     vector = envstep.vector_throughput(0.5 if settings.quick else envstep.VECTOR_SECONDS)
@@ -975,7 +1001,6 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
             "rounds": settings.rounds,
             "warmup": settings.warmup,
             "check_states": settings.check_states,
-            "count_steps": settings.count_steps,
             "quick": settings.quick,
             "timer": "time.perf_counter_ns around each call",
             "gc_disabled_during_timing": True,
@@ -994,7 +1019,7 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
         "cases": records,
         "ratios": compute_ratios(medians, cases),
         "targets": evaluate_targets(medians, skipped, settings.quick),
-        "physics": envstep.physics_bounds(counts, medians),
+        "physics": envstep.physics_bounds(counts, {r["key"]: r for r in records}),
         "vector": vector,
         "agreement": agreement,
         "skipped": skipped,
