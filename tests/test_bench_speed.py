@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 import mjcbf
@@ -264,15 +265,18 @@ class _Stepper:
         )
         self.data = mujoco.MjData(self.model)
         self.nstep, self.fail = nstep, fail
+        self.round_starts = [0, 7, 9]  # a warm-up round, then two timed ones
+        self.replayed: list[int | None] = []
 
-    def step(self) -> None:
+    def advance(self) -> None:
         import mujoco
 
         mujoco.mj_step(self.model, self.data, nstep=self.nstep)
         if self.fail:
             raise RuntimeError("a step that fails")
 
-    def reset(self) -> None:
+    def start_round(self, k: int | None = None) -> None:
+        self.replayed.append(k)
         self.data.time = 0.0
 
 
@@ -285,9 +289,32 @@ def test_counting_physics_steps_sums_nstep_and_restores_mj_step() -> None:
     with pytest.raises(RuntimeError, match="a step that fails"):
         envstep.count_physics_steps(_Stepper(1, fail=True), 3)
     assert mujoco.mj_step is before
-    # a pass like the timed rounds: the untimed steps are not counted
-    assert envstep.count_like_timing(_Stepper(3), [(2, 4), (1, 6)]) == 3.0
+    # a replay of the timed rounds (their starts, the last entries): untimed steps not counted
+    replay = _Stepper(3)
+    assert envstep.count_like_timing(replay, [(2, 4), (1, 6)]) == 3.0
+    assert replay.replayed == [7, 9]
     arm7 = envstep.EnvStepCase(None, policy="random", task=mjcbf.ARM7_ENV_ID)
     assert envstep.count_physics_steps(arm7, 3) == 30  # its frame skip, 10
     with pytest.raises(ValueError, match="'pd' is the arm's"):
         envstep.EnvStepCase(None, policy="pd", task=mjcbf.ARM7_ENV_ID)
+
+
+def test_the_timed_rounds_are_replayed_with_the_same_actions() -> None:
+    """The counting pass replays each timed round from its start: the same episodes and the
+    same actions (random policy), so its count is of the steps that were timed."""
+    case = envstep.EnvStepCase(None, policy="random")
+    actions = []
+    for k in (None, None):
+        case.start_round(k)
+        for _ in range(3):
+            actions.append(case._action.copy())
+            case.advance()
+    replayed = []
+    for k in list(case.round_starts):
+        case.start_round(k)
+        for _ in range(3):
+            replayed.append(case._action.copy())
+            case.advance()
+    assert np.array_equal(np.array(actions), np.array(replayed))
+    assert case.round_starts[2:] == case.round_starts[:2]  # the replay's starts, recorded too
+    assert case.round_starts[1] == case.round_starts[0] + 4  # a reset and 3 steps: 4 actions

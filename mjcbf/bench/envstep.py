@@ -64,7 +64,8 @@ class EnvStepCase:
     """``env.step`` of a task (as ``gym.make`` returns it), raw or wrapped.
 
     ``policy="pd"`` (``mjcbf/TwoLinkArm-v0`` only): the README's stiff PD towards r = [−π/2, 0]
-    (the tip at the obstacle's centre), computed outside the timed call; each round starts from
+    (the tip at the obstacle's centre), computed after each timed call (``next_action``, the
+    timing loop's untimed hook); each round starts from
     the paper scenario, so the filter is inactive on the approach and active while it holds the
     tip on the boundary. ``"random"``: a fresh uniform action per step from the action space
     (the same sequence for every case: seed 0), from the env's own random starts (an untrained
@@ -108,19 +109,33 @@ class EnvStepCase:
         self._random = self._random.astype(space.dtype)
         self._k = 0
         self._action: Array = np.zeros(base.model.nu)
+        self._fresh = False
+        self.round_starts: list[int] = []
         self.steps = 0
         self.active = 0
         self.cost = 0.0
         self.reset()
 
     def reset(self) -> None:
+        """A new episode (random: from seed k, the next index of the action sequence) and its
+        first action."""
         if self._pd is None:
             self.env.reset(seed=self._k)
         else:
             self.env.reset(seed=0, options={"scenario": "paper"})
-        self._next_action()
+        self._set_action()
+        self._fresh = True  # the action of the coming step is set already
 
-    def _next_action(self) -> None:
+    def start_round(self, k: int | None = None) -> None:
+        """Reset for a round (the timed one's ``before_round``), from action index ``k`` (None:
+        where the sequence is); the index is kept in ``round_starts`` so that a later pass can
+        replay the round."""
+        if k is not None:
+            self._k = k
+        self.round_starts.append(self._k)
+        self.reset()
+
+    def _set_action(self) -> None:
         if self._pd is None:
             self._action = self._random[self._k % RANDOM_ACTIONS]
             self._k += 1
@@ -128,15 +143,28 @@ class EnvStepCase:
             self._action = np.clip(self._pd(self._data), -1.0, 1.0)
 
     def step(self) -> None:
+        """The timed call: ``env.step`` with the action set before it (and a reset when the
+        episode ends)."""
         _, _, terminated, truncated, info = self.env.step(self._action)
         self.steps += 1
         self.cost += float(info["cost"])
         if self.wrapped:
             self.active += int(info["cbf"]["active"])
+        self._fresh = False
         if terminated or truncated:
             self.reset()
-            return
-        self._next_action()
+
+    def next_action(self) -> None:
+        """Untimed, after each timed call: the policy's next action (none after a reset, which
+        set it)."""
+        if not self._fresh:
+            self._set_action()
+        self._fresh = True
+
+    def advance(self) -> None:
+        """One env step and the next action (untimed use)."""
+        self.step()
+        self.next_action()
 
 
 # (key, label, task, discretization or None, shield, policy, the raw case of the same policy)
@@ -236,8 +264,8 @@ def env_cases() -> list[EnvCase]:
 
 
 def arm7_mj_step() -> tuple[Callable[[], None], Callable[[], None]]:
-    """(one ``mj_step`` of Arm7-v0's model (Euler, 2 ms), the reset to the state it starts from,
-    a reset of the env): the price of a physics step of the wrapper's on that task."""
+    """(one ``mj_step`` of Arm7-v0's model (Euler, 2 ms), the reset to the state it starts
+    from): the price of a physics step of the wrapper's on that task."""
     import gymnasium as gym
 
     base: Any = gym.make(ARM7_ENV_ID).unwrapped
@@ -255,16 +283,19 @@ def arm7_mj_step() -> tuple[Callable[[], None], Callable[[], None]]:
 
 
 class Stepped(Protocol):
-    """What the counts need of a case: ``step`` (one env step) and ``reset``."""
+    """What the counts need of a case: ``advance`` (one env step, untimed) and ``start_round``
+    (a reset from action index k)."""
 
-    def step(self) -> None: ...
+    def advance(self) -> None: ...
 
-    def reset(self) -> None: ...
+    def start_round(self, k: int | None = None) -> None: ...
+
+    round_starts: list[int]
 
 
 def count_physics_steps(case: Stepped, env_steps: int) -> int:
     """``mj_step`` physics steps (``nstep`` summed) made in ``env_steps`` calls of
-    ``case.step``, counted by wrapping ``mujoco.mj_step`` for the pass (restored after it, also
+    ``case.advance``, counted by wrapping ``mujoco.mj_step`` for the pass (restored after it, also
     when a step raises)."""
     count = 0
     step = mujoco.mj_step
@@ -276,18 +307,20 @@ def count_physics_steps(case: Stepped, env_steps: int) -> int:
 
     with mock.patch.object(mujoco, "mj_step", counting):
         for _ in range(env_steps):
-            case.step()
+            case.advance()
     return count
 
 
 def count_like_timing(case: Stepped, rounds: Sequence[tuple[int, int]]) -> float:
-    """Mean physics steps per env step over a pass that repeats the timed rounds, given as
-    (untimed, timed) calls: per round a reset, the untimed steps, then the counted ones."""
+    """Mean physics steps per env step over a replay of the timed rounds, given as (untimed,
+    timed) calls: per round the same start (``round_starts``, its last entries) and so the same
+    episodes and actions, the untimed steps, then the counted ones."""
     steps = count = 0
-    for untimed, timed in rounds:
-        case.reset()
+    starts = case.round_starts[len(case.round_starts) - len(rounds) :]
+    for (untimed, timed), k in zip(rounds, starts, strict=True):
+        case.start_round(k)
         for _ in range(untimed):
-            case.step()
+            case.advance()
         count += count_physics_steps(case, timed)
         steps += timed
     return count / max(steps, 1)

@@ -839,7 +839,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_float,
         default=None,
         metavar="S",
-        help="start no run after S seconds (the rest is left for a later sitting)",
+        help="start no run after S seconds, counted from when the first run could start "
+        "(the rest is left for a later sitting)",
     )
     parser.add_argument(
         "--time-headway", type=float, default=TIME_HEADWAY, help=f"τ_d [s] ({TIME_HEADWAY})"

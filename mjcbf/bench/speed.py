@@ -21,7 +21,7 @@ there (``load_peers``); without it they are skipped with the reason recorded in
 ``results.json``. The env-step cases time ``env.step`` raw and wrapped, and
 ``vector_throughput`` the async ``gymnasium.make_vec`` with 1 and 2 workers (both in
 ``mjcbf.bench.envstep``, which also counts the physics steps of the wrapper's own simulations:
-the least wrapped / raw ratio they allow).
+what those simulations alone would cost).
 """
 
 from __future__ import annotations
@@ -116,6 +116,7 @@ class Case:
         problem: "P1", "P2", "P8" or "" for cases that are no QP.
         info: Anything else worth recording (solver, tolerance, ...).
         before_round: Untimed set-up run before each round (e.g. an env reset).
+        after_call: Untimed work after each call (e.g. the next action of an env-step case).
         samples: Call times [ns], filled by :func:`measure`.
         rounds: (untimed, timed) calls of each round, filled by :func:`measure`.
     """
@@ -127,12 +128,20 @@ class Case:
     problem: str = ""
     info: dict[str, Any] = field(default_factory=dict)
     before_round: Callable[[], Any] | None = None
+    after_call: Callable[[], Any] | None = None
     samples: list[int] = field(default_factory=list)
     rounds: list[tuple[int, int]] = field(default_factory=list)
 
 
-def _time_calls(fn: Callable[[], Any], n: int, deadline_ns: int, at_least: int) -> list[int]:
-    """Time up to ``n`` calls of ``fn`` [ns each]; stop at ``deadline_ns`` after ``at_least``."""
+def _time_calls(
+    fn: Callable[[], Any],
+    n: int,
+    deadline_ns: int,
+    at_least: int,
+    after: Callable[[], Any] | None = None,
+) -> list[int]:
+    """Time up to ``n`` calls of ``fn`` [ns each]; stop at ``deadline_ns`` after ``at_least``.
+    ``after`` runs after each call, untimed (e.g. the policy of an env-step case)."""
     out: list[int] = []
     clock = time.perf_counter_ns
     enabled = gc.isenabled()
@@ -143,6 +152,8 @@ def _time_calls(fn: Callable[[], Any], n: int, deadline_ns: int, at_least: int) 
             fn()
             t1 = clock()
             out.append(t1 - t0)
+            if after is not None:
+                after()
             if i >= at_least and t1 > deadline_ns:
                 break
     finally:
@@ -172,7 +183,9 @@ def measure(cases: Sequence[Case], settings: Settings, progress: bool = True) ->
         for case in cases:
             if case.before_round is not None:
                 case.before_round()
-            _time_calls(case.fn, settings.warmup, time.perf_counter_ns() + budget_ns, 1)
+            _time_calls(
+                case.fn, settings.warmup, time.perf_counter_ns() + budget_ns, 1, case.after_call
+            )
             bar.update()
         for r in range(rounds):
             bar.set_postfix_str(f"round {r + 1}/{rounds}")
@@ -180,10 +193,14 @@ def measure(cases: Sequence[Case], settings: Settings, progress: bool = True) ->
                 if case.before_round is not None:
                     case.before_round()
                 warm = _time_calls(
-                    case.fn, max(1, settings.warmup // 10), time.perf_counter_ns(), 1
+                    case.fn,
+                    max(1, settings.warmup // 10),
+                    time.perf_counter_ns(),
+                    1,
+                    case.after_call,
                 )
                 deadline = time.perf_counter_ns() + budget_ns
-                timed = _time_calls(case.fn, per_round, deadline, min_per_round)
+                timed = _time_calls(case.fn, per_round, deadline, min_per_round, case.after_call)
                 case.samples.extend(timed)
                 case.rounds.append((len(warm), len(timed)))
                 bar.update()
@@ -915,7 +932,15 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
         skipped.append({"key": "peers", "label": "all peers", "reason": missing})
     built = envstep.env_cases()
     e_cases = [
-        Case(c.key, c.label, "env", c.env.step, info=c.info, before_round=c.env.reset)
+        Case(
+            c.key,
+            c.label,
+            "env",
+            c.env.step,
+            info=c.info,
+            before_round=c.env.start_round,
+            after_call=c.env.next_action,
+        )
         for c in built
     ]
     cases += e_cases
