@@ -41,23 +41,15 @@ ENV_POLICIES = {  # what EnvStepCase's policies are, for results.json
 
 def _wrap(env: Any, task: str, discretization: str, shield: str) -> Any:
     """``SafeActionWrapper`` of the task: the arm's end effector against the env's own obstacle
-    (the paper's sphere) with the wrapper's defaults, or, on Arm7, every collision geom of
-    link1's subtree against the box with the wholebody suite's τ_d and α."""
+    (the paper's sphere) with the wrapper's defaults, or, on Arm7, the wholebody suite's filter
+    (every collision geom of link1's subtree against the box)."""
     import mjcbf
     from mjcbf.bench import wholebody
 
+    options: dict[str, Any] = {"discretization": discretization, "shield": shield}
     if task == ENV_ID:
-        obstacles = env.unwrapped.obstacles
-        return mjcbf.SafeActionWrapper(env, obstacles, discretization=discretization, shield=shield)
-    return mjcbf.SafeActionWrapper(
-        env,
-        [mjcbf.Geom("obstacle")],
-        robot=mjcbf.Subtree("link1"),
-        time_headway=wholebody.TIME_HEADWAY,
-        alpha=wholebody.ALPHA,
-        discretization=discretization,
-        shield=shield,
-    )
+        return mjcbf.SafeActionWrapper(env, env.unwrapped.obstacles, **options)
+    return wholebody.body_wrapper(env, "link1", ("obstacle",), **options)
 
 
 class EnvStepCase:
@@ -94,7 +86,7 @@ class EnvStepCase:
         env = gym.make(task)
         if wrapper is not None:
             env = _wrap(env, task, wrapper, shield)
-        self.env, self.wrapped, self.policy, self.task = env, wrapper is not None, policy, task
+        self.env, self.wrapped = env, wrapper is not None
         base: Any = env.unwrapped
         self.model: mujoco.MjModel = base.model
         self._data = base.data
@@ -167,10 +159,23 @@ class EnvStepCase:
         self.next_action()
 
 
-# (key, label, task, discretization or None, shield, policy, the raw case of the same policy)
+class EnvCaseSpec(NamedTuple):
+    """One env-step case: its key and label, the task, the wrapper's discretization (None:
+    raw) and shield, the policy, and the raw case of the same task and policy that its ratio
+    divides by ("" for a raw case)."""
+
+    key: str
+    label: str
+    task: str
+    wrapper: str | None
+    shield: str
+    policy: str
+    raw: str
+
+
 ENV_CASES = (
-    ("env_step_raw", "env.step, TwoLinkArm-v0 raw", ENV_ID, None, "off", "pd", ""),
-    (
+    EnvCaseSpec("env_step_raw", "env.step, TwoLinkArm-v0 raw", ENV_ID, None, "off", "pd", ""),
+    EnvCaseSpec(
         "env_step_wrapped",
         "env.step, SafeActionWrapper (sampled, no shield)",
         ENV_ID,
@@ -179,7 +184,7 @@ ENV_CASES = (
         "pd",
         "env_step_raw",
     ),
-    (
+    EnvCaseSpec(
         "env_step_wrapped_shield",
         "env.step, SafeActionWrapper (sampled + braking shield, default)",
         ENV_ID,
@@ -188,7 +193,7 @@ ENV_CASES = (
         "pd",
         "env_step_raw",
     ),
-    (
+    EnvCaseSpec(
         "env_step_wrapped_continuous",
         "env.step, SafeActionWrapper (continuous)",
         ENV_ID,
@@ -197,7 +202,7 @@ ENV_CASES = (
         "pd",
         "env_step_raw",
     ),
-    (
+    EnvCaseSpec(
         "env_step_raw_random",
         "env.step, TwoLinkArm-v0 raw, random actions",
         ENV_ID,
@@ -206,7 +211,7 @@ ENV_CASES = (
         "random",
         "",
     ),
-    (
+    EnvCaseSpec(
         "env_step_wrapped_shield_random",
         "env.step, SafeActionWrapper (default), random actions",
         ENV_ID,
@@ -215,7 +220,7 @@ ENV_CASES = (
         "random",
         "env_step_raw_random",
     ),
-    (
+    EnvCaseSpec(
         "env_step_arm7_raw",
         "env.step, Arm7-v0 raw, random servo targets",
         ARM7_ENV_ID,
@@ -224,7 +229,7 @@ ENV_CASES = (
         "random",
         "",
     ),
-    (
+    EnvCaseSpec(
         "env_step_arm7_wrapped",
         "env.step, Arm7-v0 + whole-body SafeActionWrapper (default), random servo targets",
         ARM7_ENV_ID,
@@ -234,8 +239,7 @@ ENV_CASES = (
         "env_step_arm7_raw",
     ),
 )
-RAW_OF = {key: raw for key, *_, raw in ENV_CASES if raw}  # wrapped case -> its raw case
-TASK_OF = {key: task for key, _, task, *_ in ENV_CASES}
+RAW_OF = {c.key: c.raw for c in ENV_CASES if c.raw}  # wrapped case -> its raw case
 # the speed benchmark's mj_step case of each task's model (speed.mujoco_cases, arm7_mj_step)
 MJ_STEP_OF = {ENV_ID: "mj_step_rk4", ARM7_ENV_ID: "mj_step_arm7"}
 
@@ -253,13 +257,13 @@ class EnvCase(NamedTuple):
 def env_cases() -> list[EnvCase]:
     """Every entry of ``ENV_CASES``, built."""
     cases = []
-    for key, label, task, wrapper, shield, policy, raw in ENV_CASES:
-        env = EnvStepCase(wrapper, shield, policy, task)
-        nominal = ENV_POLICIES["random_targets" if task == ARM7_ENV_ID else policy]
-        info = {"task": task, "wrapper": wrapper, "shield": shield, "nominal": nominal}
-        if raw:
-            info["raw"] = raw
-        cases.append(EnvCase(key, label, env, info))
+    for c in ENV_CASES:
+        env = EnvStepCase(c.wrapper, c.shield, c.policy, c.task)
+        nominal = ENV_POLICIES["random_targets" if c.task == ARM7_ENV_ID else c.policy]
+        info = {"task": c.task, "wrapper": c.wrapper, "shield": c.shield, "nominal": nominal}
+        if c.raw:
+            info["raw"] = c.raw
+        cases.append(EnvCase(c.key, c.label, env, info))
     return cases
 
 
@@ -335,8 +339,8 @@ def physics_bounds(
     the fastest ``mj_step`` measured; next to ``ratio``, the measured mean(wrapped) / mean(raw)
     (means, not medians: times per env step add up in the mean)."""
     out: list[dict[str, Any]] = []
-    for key, raw in RAW_OF.items():
-        step_key = MJ_STEP_OF[TASK_OF[key]]
+    for key, raw, task in ((c.key, c.raw, c.task) for c in ENV_CASES if c.raw):
+        step_key = MJ_STEP_OF[task]
         if key not in counts or raw not in counts or not {key, raw, step_key} <= set(stats):
             continue
         extra = counts[key] - counts[raw]

@@ -110,14 +110,36 @@ def make_env(env_id: str) -> Any:
     return env
 
 
-def make_wrapper(env: Any, setup: Setup) -> SafeActionWrapper:
-    """The filter "sampled+limits": the wrapper's defaults (sampled-data, braking shield)."""
+def body_wrapper(
+    env: Any,
+    robot: str,
+    obstacles: Sequence[str],
+    time_headway: float = TIME_HEADWAY,
+    alpha: float = ALPHA,
+    **options: Any,
+) -> SafeActionWrapper:
+    """The whole-body ``SafeActionWrapper``: every collision geom of ``robot``'s subtree against
+    the geoms ``obstacles``; ``options`` are the wrapper's other keywords (its defaults
+    otherwise: sampled-data, braking shield)."""
     return SafeActionWrapper(
         env,
-        [Geom(name) for name in setup.obstacles],
-        robot=Subtree(setup.robot),
-        time_headway=setup.time_headway_s,
-        alpha=setup.alpha_per_s,
+        [Geom(name) for name in obstacles],
+        robot=Subtree(robot),
+        time_headway=time_headway,
+        alpha=alpha,
+        **options,
+    )
+
+
+def make_wrapper(env: Any, setup: Setup) -> SafeActionWrapper:
+    """The filter "sampled+limits" of ``setup``: the wrapper's defaults (sampled-data, braking
+    shield)."""
+    return body_wrapper(
+        env,
+        setup.robot,
+        setup.obstacles,
+        setup.time_headway_s,
+        setup.alpha_per_s,
         self_collision=setup.self_collision,
         joint_limits=setup.joint_limits,
     )
