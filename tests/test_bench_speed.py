@@ -198,6 +198,10 @@ def test_the_async_vector_throughput_is_measured(
     rates = vector["env_steps_per_s"]
     assert _positive(rates["1"]) and _positive(rates["2"])
     assert vector["ratio_2_over_1"] == pytest.approx(rates["2"] / rates["1"])
+    # the rounds alternate between 1 and 2 workers: one ratio per round, and their median
+    assert len(vector["ratio_per_round"]) == vector["rounds"] >= 1
+    assert all(_positive(r) for r in vector["ratio_per_round"])
+    assert vector["ratio_median_of_rounds"] == pytest.approx(np.median(vector["ratio_per_round"]))
     assert vector["met"] == (vector["ratio_2_over_1"] >= 1.7)
     assert "2 workers / 1" in (quick_run[0] / "results.md").read_text(encoding="utf-8")
 

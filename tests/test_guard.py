@@ -140,6 +140,17 @@ def test_the_obstacles_of_a_filter_cannot_be_reassigned() -> None:
     env.close()
 
 
+def test_the_time_headway_of_a_filter_cannot_be_reassigned() -> None:
+    """Assigning ``cbf.tau_d`` once changed the continuous rows but not the sampled-data
+    prediction or the compiled several-rows kernel, which keep the τ_d they were built with."""
+    env = gym.make("mjcbf/TwoLinkArm-v0")
+    wrapped = SafeActionWrapper(env, [OBSTACLE], time_headway=0.5)
+    with pytest.raises(FrozenAttributeError, match="time_headway="):
+        wrapped.cbf.tau_d = 1.0
+    assert wrapped.cbf.tau_d == 0.5
+    env.close()
+
+
 def test_unbounded_or_wider_bounds_on_a_ctrl_limited_model_are_refused() -> None:
     """MuJoCo clamps ctrl to the ctrlrange: before issue 12, ctrl_bounds=None there reported
     every step feasible while the clamped arm entered the obstacle."""

@@ -363,7 +363,8 @@ def physics_bounds(
 # --- processes: gymnasium.make_vec(..., "async") ----------------------------------------------
 
 VECTOR_WORKERS = (1, 2)  # sub-envs (worker processes) of the async vector env
-VECTOR_SECONDS = 8.0  # [s] of wall time per worker count
+VECTOR_SECONDS = 8.0  # [s] of wall time per worker count, all rounds together
+VECTOR_ROUNDS = 8  # timed rounds, alternating between 1 and 2 workers
 VECTOR_TARGET = 1.7  # issue 13: throughput of 2 workers / 1 worker, nothing else running
 
 
@@ -373,35 +374,55 @@ def _vector_safe_arm(env: Any) -> Any:
     return _wrap(env, ENV_ID, "sampled", "auto")
 
 
-def vector_throughput(seconds: float) -> dict[str, Any]:
+def vector_throughput(seconds: float, rounds: int = VECTOR_ROUNDS) -> dict[str, Any]:
     """Env steps per second of ``gymnasium.make_vec(mjcbf.ENV_ID, n, vectorization_mode="async",
     wrappers=[SafeActionWrapper])`` with the default filter in every sub-env, for n = 1 and 2
-    workers: random actions (seed 0) from the env's random resets (autoreset), ``seconds`` of
-    wall time per n after 50 untimed vector steps. The ratio is the issue's "2 workers / 1"."""
+    workers: random actions (seed 0) from the env's random resets (autoreset), after 50 untimed
+    vector steps. Both vector envs stay open, and ``rounds`` timed rounds alternate between them
+    (``seconds`` of wall time per n in all), so that a change of load falls on both alike.
+    ``ratio_2_over_1``, the issue's "2 workers / 1", is the ratio of the total rates; the
+    ratio of each round is kept too, and their median."""
     import gymnasium as gym
 
-    rates: dict[str, float] = {}
-    for n in VECTOR_WORKERS:
-        envs = gym.make_vec(ENV_ID, n, vectorization_mode="async", wrappers=[_vector_safe_arm])
-        try:
-            envs.reset(seed=0)
-            actions = np.random.default_rng(0).uniform(-1.0, 1.0, (RANDOM_ACTIONS, n, 2))
+    vectors: dict[int, Any] = {}
+    steps = {n: 0 for n in VECTOR_WORKERS}
+    busy = {n: 0.0 for n in VECTOR_WORKERS}
+    per_round: list[float] = []
+    actions = np.random.default_rng(0).uniform(-1.0, 1.0, (RANDOM_ACTIONS, max(VECTOR_WORKERS), 2))
+    try:
+        for n in VECTOR_WORKERS:
+            vectors[n] = gym.make_vec(
+                ENV_ID, n, vectorization_mode="async", wrappers=[_vector_safe_arm]
+            )
+            vectors[n].reset(seed=0)
             for k in range(50):
-                envs.step(actions[k])
-            steps, tic = 0, time.perf_counter()
-            while time.perf_counter() - tic < seconds:
-                envs.step(actions[(50 + steps) % RANDOM_ACTIONS])
-                steps += 1
-            rates[str(n)] = steps * n / (time.perf_counter() - tic)
-        finally:
+                vectors[n].step(actions[k, :n])
+        for _ in range(max(1, rounds)):
+            rate = {}
+            for n, envs in vectors.items():
+                count, tic = 0, time.perf_counter()
+                while time.perf_counter() - tic < seconds / max(1, rounds):
+                    envs.step(actions[(50 + steps[n] + count) % RANDOM_ACTIONS, :n])
+                    count += 1
+                elapsed = time.perf_counter() - tic
+                steps[n] += count
+                busy[n] += elapsed
+                rate[n] = count * n / elapsed
+            per_round.append(rate[2] / rate[1])
+    finally:
+        for envs in vectors.values():
             envs.close()
+    rates = {str(n): steps[n] * n / busy[n] for n in VECTOR_WORKERS}
     ratio = rates["2"] / rates["1"]
     return {
         "label": 'gymnasium.make_vec(TwoLinkArm-v0, n, vectorization_mode="async", '
         "wrappers=[SafeActionWrapper]), default filter, random actions",
         "seconds_per_n": seconds,
+        "rounds": max(1, rounds),
         "env_steps_per_s": rates,
         "ratio_2_over_1": ratio,
+        "ratio_per_round": per_round,
+        "ratio_median_of_rounds": float(np.median(per_round)),
         "target": VECTOR_TARGET,
         "met": ratio >= VECTOR_TARGET,
     }

@@ -19,9 +19,9 @@ Peers (qpsolvers, cvxpy, cbfpy) solve the same QP; they are our own tooling and 
 package, in the repository's ``benchmarks/speed_peers.py``, which this module loads when it is
 there (``load_peers``); without it they are skipped with the reason recorded in
 ``results.json``. The env-step cases time ``env.step`` raw and wrapped, and
-``vector_throughput`` the async ``gymnasium.make_vec`` with 1 and 2 workers (both in
-``mjcbf.bench.envstep``, which also counts the physics steps of the wrapper's own simulations:
-what those simulations alone would cost).
+``vector_throughput`` the async ``gymnasium.make_vec`` with 1 and 2 workers, in alternating
+rounds (both in ``mjcbf.bench.envstep``, which also counts the physics steps of the wrapper's
+own simulations: what those simulations alone would cost).
 """
 
 from __future__ import annotations
@@ -747,10 +747,16 @@ def render_markdown(results: dict[str, Any]) -> str:
     vector = results.get("vector")
     if vector is not None:
         rates = vector["env_steps_per_s"]
+        rounds = vector.get("ratio_per_round", [])
+        spread = (
+            f"; rounds {min(rounds):.3g}-{max(rounds):.3g}, median {np.median(rounds):.3g}"
+            if rounds
+            else ""
+        )
         lines.append(
             f"| `{vector['label']}`: env steps/s of 2 workers / 1 ({rates['2']:.0f} / "
-            f"{rates['1']:.0f}), >= {vector['target']:g} | {vector['ratio_2_over_1']:.3g} | "
-            f"{'**met**' if vector['met'] else '**not met**'} |"
+            f"{rates['1']:.0f}{spread}), >= {vector['target']:g} | "
+            f"{vector['ratio_2_over_1']:.3g} | {'**met**' if vector['met'] else '**not met**'} |"
         )
     lines += _physics_lines(results)
     lines += [

@@ -42,6 +42,7 @@ from mjcbf.safety.geometry import (
 )
 from mjcbf.safety.guard import ModelCheck, OneCallAtATime
 from mjcbf.safety.qp import (
+    FEASIBILITY_TOL,
     QP,
     DaqpQP,
     OsqpQP,
@@ -182,8 +183,11 @@ class CBFFilter:
         ctrl_bounds: "auto" (the model's ctrlrange where limited), None (unbounded: only on a
             model whose actuators MuJoCo does not clamp, e.g. ``ArmParameters(ctrl_limited=
             False)``), or (lo, hi) within the ctrlrange.
-        solver: "auto" (closed form for one row, DAQP otherwise), "osqp" (one persistent,
-            warm-started OSQP problem), or any solver name qpsolvers knows (rebuilt each call).
+        solver: "auto" (closed form for one row; several continuous rows of a point against
+            ``Sphere``/``HalfSpace`` obstacles with α linear: the compiled dual active-set
+            method of ``mjcbf.safety.activeset``, DAQP where the rows cannot all hold; DAQP
+            otherwise), "osqp" (one persistent, warm-started OSQP problem), or any solver name
+            qpsolvers knows (rebuilt each call).
         discretization: "continuous" (the paper's condition dh̃/dt + α(h̃) ≥ 0 at the sample) or
             "sampled" (h̃(x_{k+1}(u)) ≥ h̃ − T α(h̃) on MuJoCo's own prediction of the next
             control period, see ``mjcbf.safety.sampled``).
@@ -219,7 +223,7 @@ class CBFFilter:
         self._obstacles = check_obstacles(obstacles)  # type: ignore[arg-type]
         self._check = ModelCheck(model)  # data of this model only (mjcbf.safety.guard)
         self._busy = OneCallAtATime()  # one call at a time: the scratch data is shared
-        self.tau_d = tau_d = positive("time_headway", time_headway, "[s]")
+        self._tau_d = tau_d = positive("time_headway", time_headway, "[s]")
         if not callable(alpha):
             alpha = positive("alpha", alpha, valid=_ALPHA_VALID)
         self.alpha = _alpha_function(alpha)
@@ -307,9 +311,13 @@ class CBFFilter:
         )
         gain = float(alpha) if compiled else None  # type: ignore[arg-type]
         self._gain = gain if m == 1 else None
-        self._rows_gain = gain if m > 1 else None
-        # the ctrl box of the compiled path: NaN = unbounded
+        self._several_rows = gain is not None and m > 1
+        # the ctrl box of the compiled paths: NaN = unbounded
         self._box = np.full((2, self.nu), np.nan) if self.bounds is None else np.array(self.bounds)
+        # the several-rows kernel's fixed arguments: its outputs L, b, h̃, V (reused: no result
+        # refers to them), the obstacles, τ_d, γ and the box
+        buffers = (np.empty((m, self.nu)), np.empty(m), np.empty(m), np.empty(m))
+        self._rows_args = (*buffers, *self._compiled, self.tau_d, gain or 0.0, self._box)
         self._one_row_solver = "closed_form" if self.bounds is None else "closed_form_box"
         self._last_u: Array | None = None
         self._nearest = 0  # the barrier of least V at the last call
@@ -321,6 +329,18 @@ class CBFFilter:
             self._qp_solver = OsqpQP(self.nu, m + self.box.rows_count, self.box.bounded)
         else:
             self._qp_solver = QpsolversQP(solver)
+
+    @property
+    def tau_d(self) -> float:
+        """τ_d, the time headway of h̃ = V + τ_d V̇ (Eq. 8) [s] (fixed: assigning raises)."""
+        return self._tau_d
+
+    @tau_d.setter
+    def tau_d(self, value: object) -> None:
+        raise FrozenAttributeError(
+            "CBFFilter.tau_d is fixed at construction (the sampled-data prediction and the "
+            "compiled rows are built with it): build a new filter with time_headway="
+        )
 
     @property
     def obstacles(self) -> tuple[Obstacle, ...]:
@@ -482,12 +502,12 @@ class CBFFilter:
             raise InvalidActionError(_bad_nominal(self.nu, np.asarray(u_nominal)))
         if self._gain is not None:  # the paper's case: one row, α linear, solved exactly
             return self._filter_one_row(data, u_hat, self._gain)  # checks finiteness itself
+        if self._several_rows:  # several rows, continuous, α linear: one kernel
+            return self._filter_rows(data, u_hat)  # checks finiteness itself
         if not kernels.within(u_hat, MAX_VALUE):
             raise InvalidActionError(_bad_nominal(self.nu, u_hat))
         if not usable_state(data):
             return self._unusable_state(u_hat)
-        if self._rows_gain is not None:  # several rows, continuous, α linear: compiled rows
-            return self._filter_rows(data, u_hat, self._rows_gain)
         if self.condition.relinearizes:
             self._check_timestep()
         lo, hi = self._box_at(data)
@@ -610,35 +630,35 @@ class CBFFilter:
             return self._unusable_state(u_hat)
         # already inside: the guarantee is already lost; a ctrl MuJoCo would zero is no answer
         feasible = code == 0 and V >= 0.0 and _applicable(u)
-        active = correction > 0.0
-        return FilterResult(
-            u=u,
-            active=active,
-            h=h,
-            V=V,
-            correction=correction,
-            feasible=feasible,
-            status=("filtered" if active else "nominal") if feasible else "infeasible",
-            slack=slack,
-            solver=self._one_row_solver,
-            nearest=self._only_name,
+        return _kernel_result(
+            u, h, V, correction, feasible, slack, self._one_row_solver, self._only_name
         )
 
-    def _filter_rows(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
-        """Several obstacles: the rows from one compiled kernel, then the QP."""
-        dyn, m = cast(PointDynamics, self.dynamics), self.clearance.size
+    def _filter_rows(self, data: mujoco.MjData, u_hat: Array) -> FilterResult:
+        """Several obstacles: the rows and their QP in one compiled kernel (the dual active-set
+        method, ``mjcbf.safety.activeset``); DAQP's best effort when the rows cannot all hold."""
+        dyn = cast(PointDynamics, self.dynamics)
         p = dyn.prepare(data)
-        L, b, h, V = np.empty((m, self.nu)), np.empty(m), np.empty(m), np.empty(m)
-        kernels.cbf_rows(
-            p, dyn.jacs, data.qvel, dyn.sol, *self._compiled, self.tau_d, gain, L, b, h, V
+        u = np.empty(self.nu)
+        code, slack, correction, h_min, V_min, nearest = kernels.filter_rows(
+            p, dyn.jacs, data.qpos, data.qvel, dyn.sol, u_hat, u, *self._rows_args
         )
-        lo, hi = self.bounds if self.bounds is not None else (None, None)
-        if not (np.isfinite(L).all() and np.isfinite(b).all()):
-            return self._unusable_state(u_hat)  # values beyond float range
-        solution = self._solve_rows(QP(u_nominal=u_hat, L=L, b=b, lo=lo, hi=hi), self._qp_solver)
-        result = _result(u_hat, solution, float(h.min()), float(V.min()))
-        self._nearest = int(np.argmin(V))
-        return result._replace(nearest=self.clearance.names[self._nearest])
+        if code == 2:
+            raise InvalidActionError(_bad_nominal(self.nu, u_hat))
+        if code == 3:
+            return self._unusable_state(u_hat)  # a state MuJoCo would reset, or rows beyond range
+        self._nearest = int(nearest)
+        name = self.clearance.names[self._nearest]
+        if code == kernels.ROWS_UNSOLVED:  # DAQP: exact, or its relaxed best effort
+            lo, hi = self.bounds if self.bounds is not None else (None, None)
+            L, b = self._rows_args[:2]
+            qp = QP(u_nominal=u_hat, L=L.copy(), b=b.copy(), lo=lo, hi=hi)
+            result = _result(u_hat, self._qp_solver.solve(qp), h_min, V_min)
+            return result._replace(nearest=name)
+        # from inside an obstacle (V < 0) the guarantee is already lost
+        feasible = code == kernels.ROWS_SOLVED and slack <= FEASIBILITY_TOL and V_min >= 0.0
+        solver = "active_set" if correction > 0.0 else "nominal"
+        return _kernel_result(u, h_min, V_min, correction, feasible, slack, solver, name)
 
     @staticmethod
     def _clip(u: Array, lo: Array | None, hi: Array | None) -> Array:
@@ -699,6 +719,33 @@ def _result(u_hat: Array, solution: Solution, h: float, V: float) -> FilterResul
         status=status,
         slack=solution.slack,
         solver=solution.solver,
+    )
+
+
+def _kernel_result(
+    u: Array,
+    h: float,
+    V: float,
+    correction: float,
+    feasible: bool,
+    slack: float,
+    solver: str,
+    nearest: str,
+) -> FilterResult:
+    """The result of a compiled path (one row, or several rows with their QP): active when u
+    moved, status from feasible."""
+    active = correction > 0.0
+    return FilterResult(
+        u=u,
+        active=active,
+        h=h,
+        V=V,
+        correction=correction,
+        feasible=feasible,
+        status=("filtered" if active else "nominal") if feasible else "infeasible",
+        slack=slack,
+        solver=solver,
+        nearest=nearest,
     )
 
 

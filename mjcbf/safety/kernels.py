@@ -15,12 +15,16 @@ import math
 import numpy as np
 from numba import njit
 
+from mjcbf.safety import activeset
+
 SPHERE, HALFSPACE = 0, 1
 _MIN_DISTANCE = 1e-12  # [m] at a sphere's centre the normal is arbitrary: take +x
 _NORM_EPS = 1e-12  # ‖L‖² below this counts as L = 0 (erratum 5)
 _STEER_EPS = 1e-6  # |L_i| below this: coordinate i does not steer the row
 MAX_VALUE = 1e10  # mjMAXVAL: MuJoCo resets the data beyond it (qpos, qvel, qacc), zeroes a ctrl
 _LARGEST = 1.7976931348623157e308  # the largest float: |x| ≤ it means x is finite
+# filter_rows: the active-set answer, none (use DAQP), or one MuJoCo would not apply (4)
+ROWS_SOLVED, ROWS_UNSOLVED, ROWS_UNAPPLICABLE = 0, 1, 4
 
 
 @njit(cache=True, nogil=True)
@@ -250,6 +254,44 @@ def filter_one_row(
     for i in range(nu):
         correction += (u[i] - u_hat[i]) ** 2
     return (0 if feasible else 1), slack, math.sqrt(correction), h[0], V[0]
+
+
+@njit(cache=True, nogil=True)
+def filter_rows(
+    p, jacs, qpos, qvel, sol, u_hat, u, L, b, h, V, kinds, geoms, dims, sizes, tau_d, gamma, box
+):
+    """Several obstacles in one call: every row (Eqs. 8-13, α(h̃) = γ h̃) into L, b, h, V (see
+    :func:`cbf_rows`), then the QP (Eq. 15) inside ``box`` (shape (2, nu): lo, hi; unbounded when
+    its first entry is NaN) by the dual active-set method (``mjcbf.safety.activeset``) into
+    ``u``. The arguments from ``L`` on are the same at every call (the caller keeps them as one
+    tuple). Returns (code, slack, ‖u − û‖, min h̃, min V, index of the least V): code
+    ROWS_SOLVED (u is the answer; slack = max(0, max_r b_r − L_r u)), ROWS_UNAPPLICABLE (the
+    answer, beyond ±``MAX_VALUE``: MuJoCo would zero it), ROWS_UNSOLVED (the rows cannot all
+    hold, or round-off stopped the method: u is no answer, the caller solves the rows
+    otherwise), or as :func:`filter_one_row`, 2 (û not a ctrl MuJoCo applies) and 3 (a state
+    MuJoCo would reset, or rows beyond float range); nothing solved for 2 and 3."""
+    if not within(u_hat, MAX_VALUE):
+        return 2, 0.0, 0.0, 0.0, 0.0, 0
+    if not (within(qpos, MAX_VALUE) and within(qvel, MAX_VALUE)):
+        return 3, 0.0, 0.0, 0.0, 0.0, 0
+    cbf_rows(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, L, b, h, V)
+    if not (within(L, _LARGEST) and within(b, _LARGEST) and within(h, _LARGEST)):
+        return 3, 0.0, 0.0, 0.0, 0.0, 0
+    nu = u_hat.shape[0]
+    lo, hi = box[0], box[1]
+    if math.isnan(lo[0]):
+        lo, hi = np.full(nu, -np.inf), np.full(nu, np.inf)
+    code = activeset.solve_box_rows(u_hat, L, b, lo, hi, u)
+    slack = clip_and_slack(u, L, b, lo, hi, u)  # u stays in the box despite round-off
+    correction = 0.0
+    for i in range(nu):
+        correction += (u[i] - u_hat[i]) ** 2
+    nearest = np.argmin(V)
+    if code != activeset.OPTIMAL:
+        return ROWS_UNSOLVED, slack, math.sqrt(correction), h.min(), V[nearest], nearest
+    if not within(u, MAX_VALUE):  # an answer MuJoCo would zero: no answer
+        return ROWS_UNAPPLICABLE, slack, math.sqrt(correction), h.min(), V[nearest], nearest
+    return ROWS_SOLVED, slack, math.sqrt(correction), h.min(), V[nearest], nearest
 
 
 @njit(cache=True, nogil=True)
