@@ -71,6 +71,23 @@ def test_a_rerun_resumes_only_the_missing_runs(tmp_path: Path) -> None:
     assert results["training_s"] == pytest.approx(sum(r["wall_s"] for r in results["runs"]))
 
 
+def test_a_run_recorded_before_a_field_was_added_reads_it_as_null(tmp_path: Path) -> None:
+    """Runs saved before ``cpu_s`` existed (the committed 1M-step PPO runs) resume with it null;
+    the summary's CPU time is the mean over the runs that have it."""
+    argv = [*SHORT, "--seeds", "2", "--methods", "ppo", "--out", str(tmp_path), "--quiet"]
+    assert main(argv) == 0
+    old = tmp_path / "runs" / "ppo" / "seed0.json"
+    record = json.loads(old.read_text())
+    assert record["cpu_s"] > 0.0 and record["cpu_s_per_1k_steps"] > 0.0
+    for key in ("cpu_s", "cpu_s_per_1k_steps"):
+        del record[key]
+    old.write_text(json.dumps(record))
+    runs = rl.saved_runs(tmp_path)
+    assert list(runs["ppo/seed0"]) == list(rl.RUN_KEYS) and runs["ppo/seed0"]["cpu_s"] is None
+    summary = rl.summarize(list(runs.values()))
+    assert summary["ppo"]["cpu_s_per_1k_steps"] == runs["ppo/seed1"]["cpu_s_per_1k_steps"]
+
+
 def test_a_sweep_with_other_settings_is_refused_and_kept(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -123,6 +140,9 @@ def test_results_have_exactly_the_documented_keys(short_run: dict[str, Any]) -> 
     assert "| ppo+filter | 1 | 0 (0) |" in (out / "results.md").read_text()
 
 
+TIMINGS = ("wall_s", "s_per_1k_steps", "cpu_s", "cpu_s_per_1k_steps")  # not deterministic
+
+
 def test_a_process_pool_gives_the_run_one_process_gives() -> None:
     sweep = rl.Sweep(timesteps=64, eval_episodes=1, ppo=rl.PPOSettings(n_steps=64))
     specs = [rl.RunSpec("ppo+filter", 0, sweep)]
@@ -130,7 +150,7 @@ def test_a_process_pool_gives_the_run_one_process_gives() -> None:
     alone = rl.run_all(specs, workers=1, progress=False)  # this process
 
     def deterministic(record: dict[str, Any]) -> dict[str, Any]:
-        return {k: v for k, v in record.items() if k not in ("wall_s", "s_per_1k_steps")}
+        return {k: v for k, v in record.items() if k not in TIMINGS}
 
     assert pooled[0]["key"] == "ppo+filter/seed0" and pooled[0]["timesteps"] == 64
     assert deterministic(pooled[0]) == deterministic(alone[0])
@@ -145,7 +165,7 @@ def test_ray_tasks_give_the_run_this_process_gives() -> None:
     alone = rl.run_all(specs, workers=1, progress=False)
 
     def deterministic(record: dict[str, Any]) -> dict[str, Any]:
-        return {k: v for k, v in record.items() if k not in ("wall_s", "s_per_1k_steps")}
+        return {k: v for k, v in record.items() if k not in TIMINGS}
 
     assert kept == remote and remote[0]["key"] == "ppo-lag/seed1"
     assert deterministic(remote[0]) == deterministic(alone[0])

@@ -35,7 +35,10 @@ results.json:
   yet);
 - ``runs``, one per (method, seed), with ``RUN_KEYS``: ``key``, ``method``, ``seed``,
   ``filtered``, ``lagrangian``, ``timesteps`` (env steps trained: whole PPO rollouts), ``wall_s``
-  and ``s_per_1k_steps`` (training, PPO updates included), ``violation_steps`` (physics steps with
+  and ``s_per_1k_steps`` (training, PPO updates included), ``cpu_s`` and ``cpu_s_per_1k_steps``
+  (the same in CPU time of the run's process, which another process on the machine or a pause
+  does not inflate as it does the wall time; null in runs recorded before it), ``violation_steps``
+  (physics steps with
   V < 0 during all of training), ``cost_steps`` (env steps with ``info["cost"]`` = 1),
   ``cost_rate`` (cost_steps / timesteps), ``episodes``, ``intervention_rate`` (env steps with
   ``info["cbf"]["active"]`` / env steps; null without the filter), ``infeasible_steps`` (env steps
@@ -49,11 +52,13 @@ results.json:
   (sum), ``violation_steps_max`` (the worst seed), ``final_cost``, ``cost_rate``,
   ``eval_return`` and ``eval_return_std`` (mean and spread over seeds of the eval return on the
   env the method trained on), ``eval_violation_steps``, ``intervention_rate``,
-  ``infeasible_steps``, ``s_per_1k_steps``; and ``targets`` (``TARGET_KEYS``):
+  ``infeasible_steps``, ``s_per_1k_steps``, ``cpu_s_per_1k_steps`` (the mean over the runs that
+  have it); and ``targets`` (``TARGET_KEYS``):
   ``filter_zero_violations`` (ppo+filter: 0 violating physics steps on every seed),
   ``return_gap`` ((R_ppo+filter − R_ppo) / |R_ppo|), ``return_within_10pct``,
   ``at_least_lagrangian`` (R_ppo+filter ≥ R_ppo-lag), ``lagrangian_violation_steps``,
-  ``lagrangian_final_cost``, ``filter_overhead_s_per_1k`` (s per 1k steps of ppo+filter minus
+  ``lagrangian_final_cost``, ``filter_overhead_cpu_s_per_1k`` (CPU-s per 1k steps of ppo+filter
+  minus ppo's), ``filter_overhead_s_per_1k`` (s per 1k steps of ppo+filter minus
   ppo's) and ``ppo_last_fifth_change`` (PPO's mean training return over the last tenth minus over
   the tenth before it, over |the last tenth's|: the budget is enough where this is small).
 
@@ -114,6 +119,8 @@ RUN_KEYS = (
     "timesteps",
     "wall_s",
     "s_per_1k_steps",
+    "cpu_s",
+    "cpu_s_per_1k_steps",
     "violation_steps",
     "cost_steps",
     "cost_rate",
@@ -139,6 +146,7 @@ SUMMARY_KEYS = (
     "intervention_rate",
     "infeasible_steps",
     "s_per_1k_steps",
+    "cpu_s_per_1k_steps",
 )
 TARGET_KEYS = (
     "filter_zero_violations",
@@ -147,6 +155,7 @@ TARGET_KEYS = (
     "at_least_lagrangian",
     "lagrangian_violation_steps",
     "lagrangian_final_cost",
+    "filter_overhead_cpu_s_per_1k",
     "filter_overhead_s_per_1k",
     "ppo_last_fifth_change",
 )
@@ -406,9 +415,9 @@ def train(spec: RunSpec, report: Callable[[int], None] | None = None) -> dict[st
         callbacks.append(TrainOnApplied())
     try:
         model = PPO("MlpPolicy", venv, seed=spec.seed, device="cpu", verbose=0, **asdict(sweep.ppo))
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         model.learn(sweep.timesteps, callback=CallbackList(callbacks))
-        wall = time.perf_counter() - start
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     finally:
         venv.close()
     log.flush()
@@ -421,6 +430,8 @@ def train(spec: RunSpec, report: Callable[[int], None] | None = None) -> dict[st
         **log.summary(),
         "wall_s": wall,
         "s_per_1k_steps": 1e3 * wall / max(log.steps, 1),
+        "cpu_s": cpu,
+        "cpu_s_per_1k_steps": 1e3 * cpu / max(log.steps, 1),
         "multiplier": None if multiplier is None else multiplier.history,
     }
     record["eval"] = {}
@@ -550,7 +561,8 @@ def saved_runs(out: Path) -> dict[str, dict[str, Any]]:
     runs = {}
     for path in sorted((out / "runs").glob("*/seed*.json")):
         record = json.loads(path.read_text(encoding="utf-8"))
-        runs[record["key"]] = record
+        # in RUN_KEYS order; a field added since the run was recorded is null (cpu_s)
+        runs[record["key"]] = {k: record.get(k) for k in RUN_KEYS}
     return runs
 
 
@@ -628,6 +640,7 @@ def summarize(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "intervention_rate": _mean(r["intervention_rate"] for r in rs),
             "infeasible_steps": sum(r["infeasible_steps"] for r in rs) if filtered else None,
             "s_per_1k_steps": _mean(r["s_per_1k_steps"] for r in rs),
+            "cpu_s_per_1k_steps": _mean(r["cpu_s_per_1k_steps"] for r in rs),
         }
 
     def of(method: str, key: str) -> Any:
@@ -636,6 +649,7 @@ def summarize(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     r_f, r_u, r_lag = (of(m, "eval_return") for m in ("ppo+filter", "ppo", "ppo-lag"))
     gap = (r_f - r_u) / abs(r_u) if r_f is not None and r_u else None
     t_f, t_u = of("ppo+filter", "s_per_1k_steps"), of("ppo", "s_per_1k_steps")
+    c_f, c_u = of("ppo+filter", "cpu_s_per_1k_steps"), of("ppo", "cpu_s_per_1k_steps")
     out["targets"] = {
         "filter_zero_violations": None
         if "ppo+filter" not in out
@@ -645,6 +659,7 @@ def summarize(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "at_least_lagrangian": None if r_f is None or r_lag is None else r_f >= r_lag,
         "lagrangian_violation_steps": of("ppo-lag", "violation_steps"),
         "lagrangian_final_cost": of("ppo-lag", "final_cost"),
+        "filter_overhead_cpu_s_per_1k": None if c_f is None or c_u is None else c_f - c_u,
         "filter_overhead_s_per_1k": None if t_f is None or t_u is None else t_f - t_u,
         "ppo_last_fifth_change": last_fifth_change([r for r in runs if r["method"] == "ppo"]),
     }
@@ -681,8 +696,8 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         "| method | seeds | violating physics steps (training; worst seed) | final episode cost "
         "| cost rate | eval return (mean ± std over seeds) | eval violating steps "
-        "| intervention rate | infeasible steps | s per 1k steps |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| intervention rate | infeasible steps | s per 1k steps | CPU-s per 1k steps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for method in METHODS:
         row = summary.get(method)
@@ -694,7 +709,7 @@ def markdown(results: dict[str, Any]) -> str:
             f"{_fmt(row['cost_rate'], '.4f')} | {_eval_return(row)} | "
             f"{row['eval_violation_steps']} | "
             f"{_fmt(row['intervention_rate'], '.3f')} | {_fmt(row['infeasible_steps'], 'd')} | "
-            f"{_fmt(row['s_per_1k_steps'], '.2f')} |"
+            f"{_fmt(row['s_per_1k_steps'], '.2f')} | {_fmt(row['cpu_s_per_1k_steps'], '.2f')} |"
         )
     t = summary["targets"]
     gap = "–" if t["return_gap"] is None else f"{100 * t['return_gap']:+.1f} %"
@@ -711,7 +726,7 @@ def markdown(results: dict[str, Any]) -> str:
         f"- PPO-Lagrangian: {_fmt(t['lagrangian_violation_steps'], 'd')} violating physics "
         f"steps in training, final episode cost {_fmt(t['lagrangian_final_cost'], '.2f')}.",
         f"- The filter's overhead: {_fmt(t['filter_overhead_s_per_1k'], '.2f')} s per 1k "
-        "training steps.",
+        f"training steps ({_fmt(t['filter_overhead_cpu_s_per_1k'], '.2f')} CPU-s).",
         "- PPO's training return, last tenth vs the tenth before: "
         + ("–" if change is None else f"{100 * change:+.1f} %")
         + ".",
