@@ -6,6 +6,7 @@ Render tests need an OpenGL context: they skip, with the reason, only when no he
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 import os
@@ -23,6 +24,7 @@ import pytest
 from matplotlib.lines import Line2D
 from PIL import Image
 
+from mjcbf.envs.two_link_arm import TwoLinkArmEnv
 from mjcbf.errors import InvalidParameterError, RenderingUnavailableError
 from mjcbf.simulate import Run, RunConfig, run_scenario
 from mjcbf.viz import figures, gl, video
@@ -256,6 +258,55 @@ def test_comparison_video_puts_the_runs_side_by_side(
     assert frames.shape == (round(DURATION * 5), 120, 320, 3)
     last = frames[-1].astype(int)  # at 6 s the unfiltered arm is elsewhere than the filtered one
     assert np.abs(last[:, :160] - last[:, 160:]).mean() > 1.0
+
+
+def test_comparison_panels_are_the_runs_own_frames(
+    rendering: str, paper_runs: dict[bool, Run]
+) -> None:
+    """The two panels, drawn through one shared renderer into one reused frame, are each run's
+    own video (as render_frames draws it alone) but for the 2 px edge between them."""
+    runs = [paper_runs[False], paper_runs[True]]
+    alone = [video.render_frames(run, fps=2, width=160, height=120, progress=False) for run in runs]
+    both = [f.copy() for f in video._iter_frames(runs, 2, 160, 120, False, False)]
+    assert len(both) == len(alone[0]) == round(DURATION * 2)
+    for i, frame in enumerate(both):
+        np.testing.assert_array_equal(frame[:, :158], alone[0][i][:, :158])
+        np.testing.assert_array_equal(frame[:, 162:], alone[1][i][:, 2:])
+        assert np.all(frame[:, 158:162] == video._EDGE_RGB)
+    assert not np.array_equal(alone[0][0], alone[0][-1])  # frames are kept, not the last one
+
+
+def test_equal_models_share_one_renderer_of_the_frame_size(
+    rendering: str, paper_runs: dict[bool, Run]
+) -> None:
+    """One canvas for equal models (the two runs of a comparison), another for a different one;
+    each renderer's offscreen buffer is the frame (the arm's asset asks for 1920x1080), also
+    when the frame is larger than the asset's."""
+    env = TwoLinkArmEnv(gravity=9.81)
+    env.close()  # its model stays
+    other = env.model
+    models = [paper_runs[False].env.model, paper_runs[True].env.model, other]
+    assert models[0] is not models[1] and models[0].vis.global_.offwidth == 1920
+    with contextlib.ExitStack() as stack:
+        canvases = video._canvases(models, 2000, 1200, False, stack)
+        assert canvases[0] is canvases[1] and canvases[2] is not canvases[0]
+        for canvas in canvases:
+            buffer = canvas.model.vis.global_
+            assert (buffer.offwidth, buffer.offheight) == (2000, 1200)
+            assert canvas.renderer.render().shape == (1200, 2000, 3)
+        assert models[0].vis.global_.offwidth == 1920  # the run's model is untouched
+    assert all(canvas.renderer._mjr_context is None for canvas in canvases)  # closed
+
+
+def test_pixel_set_holds_each_pixel_once() -> None:
+    pixels = video._PixelSet(4, 5)
+    pixels.add(np.array([0, 1, 3]), np.array([4, 2, 0]))
+    pixels.add(np.array([1, 2]), np.array([2, 2]))  # (1, 2) is held already
+    assert list(zip(pixels.rows, pixels.columns, strict=True)) == [(0, 4), (1, 2), (3, 0), (2, 2)]
+    pixels.clear()
+    assert pixels.rows.size == pixels.columns.size == 0
+    pixels.add(np.array([1]), np.array([2]))  # held again after clear
+    assert list(zip(pixels.rows, pixels.columns, strict=True)) == [(1, 2)]
 
 
 def _open_renderers() -> dict[int, mujoco.Renderer]:

@@ -12,12 +12,15 @@ MuJoCo's free camera. Both go through one :class:`Recording` and one replay.
 
 Speed (Mesa llvmpipe, no GPU): the default mode turns shadows and multisample anti-aliasing off,
 draws the floor as one untextured quad with grid lines and tessellates spheres and capsules
-coarser: about 5 ms of GL and 7-8 ms of CPU per 640x480 frame on 2 cores, plus about 2.6 ms of
-ffmpeg (x264 ``ultrafast``). ``quality=True`` turns MSAA (4x) and the shadow flag on and keeps the
-textured floor and MuJoCo's tessellation: about 50 ms of CPU per frame. (The arm's asset has no
-shadow-casting light; making its overhead light cast shadows washes the floor out to white.)
-One renderer is made per run and reused for all its frames; frames stream into ffmpeg, so a 60 s
-video never sits in memory (:func:`render_frames` does hold all frames: use it for short runs).
+coarser, and sizes the offscreen buffer to the frame: about 3.5 ms of CPU for GL and 1.5 ms for
+the overlay per 640x480 panel (measured on 2 cores shared with other work), plus about 4 ms of
+ffmpeg per side-by-side frame (x264 ``ultrafast``; most of it is the conversion of RGB to YUV
+4:2:0). ``quality=True`` turns MSAA (4x) and the shadow flag on and keeps the textured floor and
+MuJoCo's tessellation: about 50 ms of CPU per frame. (The arm's asset has no shadow-casting
+light; making its overhead light cast shadows washes the floor out to white.) One renderer is
+made per model and reused for all frames, by both panels of a comparison of one model's runs;
+each frame is drawn into one reused array and streams into ffmpeg, so a 60 s video never sits
+in memory (:func:`render_frames` does hold all frames: use it for short runs).
 """
 
 from __future__ import annotations
@@ -321,6 +324,34 @@ class _Text:
         target[:] = target * (1.0 - a) + np.asarray(rgb, dtype=np.float32) * a
 
 
+class _PixelSet:
+    """A growing set of an image's pixels, each held once: adding costs what is added, not the
+    size of the set (the trail's ``np.union1d`` re-sorted every pixel of it at every frame).
+
+    Attributes:
+        rows, columns: The pixels held, in the order added [px]. Shapes (n,), (n,).
+    """
+
+    def __init__(self, height: int, width: int) -> None:
+        self._held = np.zeros((height, width), dtype=bool)
+        self.rows = np.zeros(0, dtype=np.intp)
+        self.columns = np.zeros(0, dtype=np.intp)
+
+    def add(self, rows: NDArray[np.intp], columns: NDArray[np.intp]) -> None:
+        """Add the pixels (``rows[i]``, ``columns[i]``), each given once (e.g. by ``np.nonzero``);
+        those already held are skipped."""
+        new = ~self._held[rows, columns]
+        rows, columns = rows[new], columns[new]
+        self._held[rows, columns] = True
+        self.rows = np.concatenate([self.rows, rows])
+        self.columns = np.concatenate([self.columns, columns])
+
+    def clear(self) -> None:
+        """Hold no pixel."""
+        self._held[:] = False
+        self.rows, self.columns = self.rows[:0], self.columns[:0]
+
+
 # --- what a replay draws ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Recording:
@@ -419,21 +450,22 @@ def recording(run: AnyRun) -> Recording:
     )
 
 
-# --- the renderer of one run -------------------------------------------------------------------
-class _Replay:
-    """One mujoco.Renderer and MjData for one recording, reused for all its frames.
+# --- the renderers ------------------------------------------------------------------------------
+class _Canvas:
+    """One mujoco.Renderer and the copy of a model that it draws, with the video's visual
+    settings; the panels of one model share it (:func:`_canvases`).
 
     The renderer (made last in the constructor) holds a GL context and its buffers until
-    :meth:`close`; use the replay as a context manager.
+    :meth:`close`; use the canvas as a context manager.
     """
 
-    def __init__(self, rec: Recording, width: int, height: int, quality: bool) -> None:
+    def __init__(self, model: mujoco.MjModel, width: int, height: int, quality: bool) -> None:
         gl.require_rendering()
-        self.rec = rec
         self.width, self.height = width, height
-        model = copy.deepcopy(rec.model)  # own visual settings; the run's env is untouched
-        model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
-        model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+        model = copy.deepcopy(model)  # own visual settings; the run's env is untouched
+        # The offscreen buffer is exactly the frame: every render clears and reads all of it, so
+        # the paper arm's 1920x1080 buffer made a 640x480 frame about 1.5x slower in llvmpipe.
+        model.vis.global_.offwidth, model.vis.global_.offheight = width, height
         model.vis.quality.offsamples = _QUALITY_SAMPLES if quality else 0
         has_floor = _has(model, mujoco.mjtObj.mjOBJ_GEOM, _FLOOR)
         self.grid = _grid_lines(model) if has_floor else []
@@ -443,6 +475,61 @@ class _Replay:
             model.vis.quality.numslices = min(model.vis.quality.numslices, _FAST_SLICES)
             model.vis.quality.numstacks = min(model.vis.quality.numstacks, _FAST_STACKS)
         self.model = model
+        # last, so that nothing above can fail with a GL context made and not yet closed
+        self.renderer = mujoco.Renderer(model, height=height, width=width)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(quality)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = bool(quality)
+        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False  # the model has none
+
+    def close(self) -> None:
+        """Free the renderer's GL context and buffers (idempotent)."""
+        self.renderer.close()
+
+    def __enter__(self) -> _Canvas:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _model_bytes(model: mujoco.MjModel) -> NDArray[np.uint8]:
+    """``model`` as ``mj_saveModel`` writes it: equal models, equal bytes."""
+    buffer = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return buffer
+
+
+def _canvases(
+    models: Sequence[mujoco.MjModel],
+    width: int,
+    height: int,
+    quality: bool,
+    stack: contextlib.ExitStack,
+) -> list[_Canvas]:
+    """A canvas for each model, one for equal models (the two runs of a comparison), each
+    entered in ``stack``: one renderer drawing both panels spares llvmpipe a switch of GL
+    context and framebuffer per panel, about 0.8 ms of the 4 ms of a 640x480 panel."""
+    made: list[tuple[NDArray[np.uint8], _Canvas]] = []
+    canvases = []
+    for model in models:
+        key = _model_bytes(model)
+        canvas = next((c for k, c in made if np.array_equal(k, key)), None)
+        if canvas is None:
+            canvas = stack.enter_context(_Canvas(model, width, height, quality))
+            made.append((key, canvas))
+        canvases.append(canvas)
+    return canvases
+
+
+class _Replay:
+    """The MjData, camera, trail and overlay of one recording, drawn through a canvas (whose
+    renderer it may share with other replays) at every frame."""
+
+    def __init__(self, rec: Recording, canvas: _Canvas) -> None:
+        self.rec = rec
+        width, height = self.width, self.height = canvas.width, canvas.height
+        model = self.model = canvas.model
+        self.renderer, self.grid = canvas.renderer, canvas.grid
         self.data = mujoco.MjData(model)
         self.data.mocap_pos[:] = rec.mocap_pos[0]
         self.data.mocap_quat[:] = rec.mocap_quat[0]
@@ -480,28 +567,12 @@ class _Replay:
             min(width, int(widest) + 4 * self.pad),
             min(height, 3 * self.pad + self.title_size + 4 * self.line),
         )
-        self._buffer = np.empty((height, width, 3), dtype=np.uint8)
         self._scene_image = np.empty((height, width, 3), dtype=np.uint8)  # last MuJoCo render
         self._rendered_row: int | None = None  # the row whose pose it shows
         self._trail_mask = Image.new("L", (width, height), 0)
         self._trail_draw = ImageDraw.Draw(self._trail_mask)
         self._trail_row = -1  # last trajectory row drawn into the trail mask
-        self._trail_pixels = np.zeros(0, dtype=np.intp)  # flat indices of the trail's pixels
-        # last, so that nothing above can fail with a GL context made and not yet closed
-        self.renderer = mujoco.Renderer(model, height=height, width=width)
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(quality)
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = bool(quality)
-        self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False  # the model has none
-
-    def close(self) -> None:
-        """Free the renderer's GL context and buffers (idempotent)."""
-        self.renderer.close()
-
-    def __enter__(self) -> _Replay:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        self._trail = _PixelSet(height, width)  # the pixels the trail mask has set
 
     def _same_pose(self, row: int) -> bool:
         """Row ``row`` shows what the last rendered row shows (q within ``_SAME_POSE``, the same
@@ -515,8 +586,9 @@ class _Replay:
             rec.mocap_quat[row], rec.mocap_quat[last]
         )
 
-    def frame(self, row: int, previous_row: int, fps: float) -> Frame:
-        """Render row ``row``; the overlay reports the steps after ``previous_row``."""
+    def frame(self, row: int, previous_row: int, fps: float, out: Frame) -> None:
+        """Draw row ``row`` into ``out`` (shape (height, width, 3), uint8, any strides: e.g. a
+        panel of a side-by-side frame); the overlay reports the steps after ``previous_row``."""
         rec = self.rec
         if not self._same_pose(row):
             self.data.qpos[:] = rec.qpos[row]
@@ -529,17 +601,15 @@ class _Replay:
             self._add_witness(row)
             self.renderer.render(out=self._scene_image)
             self._rendered_row = row
-        image = self._buffer
-        np.copyto(image, self._scene_image)
+        np.copyto(out, self._scene_image)
         if self.trail is not None:
             self._draw_trail(row, fps)
-            image.reshape(-1, 3)[self._trail_pixels] = _TRAIL_RGB
+            out[self._trail.rows, self._trail.columns] = _TRAIL_RGB
         box_w, box_h = self.box
-        box = image[:box_h, :box_w]
-        box[:] = box * _PANEL_SHADE
+        box = out[:box_h, :box_w]
+        np.multiply(box, _PANEL_SHADE, out=box, casting="unsafe")  # = box[:] = box * shade
         acted = bool(np.any(rec.active[previous_row + 1 : row + 1]))
         self._draw_text(box, row, acted)
-        return image.copy()
 
     def _add_grid(self) -> None:
         """Grid lines on the floor, appended to the scene's geoms."""
@@ -579,7 +649,7 @@ class _Replay:
         assert self.trail is not None
         if row < self._trail_row:
             self._trail_mask.paste(0, (0, 0, self.width, self.height))
-            self._trail_pixels = np.zeros(0, dtype=np.intp)
+            self._trail.clear()
             self._trail_row = -1
         if row == self._trail_row:
             return
@@ -597,8 +667,7 @@ class _Replay:
         if x1 <= x0 or y1 <= y0:
             return
         ys, xs = np.nonzero(np.asarray(self._trail_mask.crop((x0, y0, x1, y1))))
-        new = (ys + y0) * self.width + (xs + x0)
-        self._trail_pixels = np.union1d(self._trail_pixels, new)
+        self._trail.add(ys + y0, xs + x0)
 
     def _draw_text(self, box: Frame, row: int, acted: bool) -> None:
         rec = self.rec
@@ -626,30 +695,31 @@ def _iter_frames(
 ) -> Generator[Frame, None, None]:
     """Frames of one run, or of several side by side (same frame times, each its own panel).
 
-    The renderers are made at the first frame and closed when the generator ends, fails or is
-    closed (``close()``: a consumer that stops early should close it, as :func:`_write` does).
+    Every frame is drawn into the same array, yielded each time (shape (height, width * number
+    of runs, 3)): it holds its frame until the next one is asked for, so a consumer that keeps
+    frames copies them (:func:`render_frames`). The renderers are made at the first frame and
+    closed when the generator ends, fails or is closed (``close()``: a consumer that stops early
+    should close it, as :func:`_write` does).
     """
     fps = check_fps(fps)
     width, height = check_frame_size(width, height)
     n = max(frame_count(run, fps) for run in runs)
     rows = [frame_rows(run, fps, n) for run in runs]
     recordings = [recording(run) for run in runs]
+    image = np.empty((height, width * len(runs), 3), dtype=np.uint8)
+    panels = [image[:, k * width : (k + 1) * width] for k in range(len(runs))]
     with contextlib.ExitStack() as stack:
-        replays = [stack.enter_context(_Replay(rec, width, height, quality)) for rec in recordings]
+        canvases = _canvases([rec.model for rec in recordings], width, height, quality, stack)
+        replays = [_Replay(rec, canvas) for rec, canvas in zip(recordings, canvases, strict=True)]
         label = " | ".join(rec.label for rec in recordings)
         for i in tqdm(range(n), desc=f"render {label}", unit="frame", disable=not progress):
-            panels = [
-                replay.frame(int(r[i]), int(r[i - 1]) if i else -1, fps)
-                for replay, r in zip(replays, rows, strict=True)
-            ]
-            if len(panels) == 1:
-                yield panels[0]
-                continue
+            for replay, r, panel in zip(replays, rows, panels, strict=True):
+                replay.frame(int(r[i]), int(r[i - 1]) if i else -1, fps, panel)
             for panel in panels[1:]:
                 panel[:, :2] = _EDGE_RGB
             for panel in panels[:-1]:
                 panel[:, -2:] = _EDGE_RGB
-            yield np.concatenate(panels, axis=1)
+            yield image
 
 
 def render_frames(
@@ -678,7 +748,7 @@ def render_frames(
         InvalidParameterError: Odd or out-of-range size, or fps not > 0.
         RenderingUnavailableError: No OpenGL context can be made (the message says what to install).
     """
-    frames = list(_iter_frames([run], fps, width, height, quality, progress))
+    frames = [frame.copy() for frame in _iter_frames([run], fps, width, height, quality, progress)]
     return np.stack(frames)
 
 
