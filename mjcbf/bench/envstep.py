@@ -363,7 +363,7 @@ def physics_bounds(
 # --- processes: gymnasium.make_vec(..., "async") ----------------------------------------------
 
 VECTOR_WORKERS = (1, 2)  # sub-envs (worker processes) of the async vector env
-VECTOR_SECONDS = 8.0  # [s] of wall time per worker count, all rounds together
+VECTOR_STEPS = 4000  # timed vector steps per worker count, all rounds together (~8 s for 1)
 VECTOR_ROUNDS = 8  # timed rounds, alternating between 1 and 2 workers
 VECTOR_TARGET = 1.7  # issue 13: throughput of 2 workers / 1 worker, nothing else running
 
@@ -374,20 +374,27 @@ def _vector_safe_arm(env: Any) -> Any:
     return _wrap(env, ENV_ID, "sampled", "auto")
 
 
-def vector_throughput(seconds: float, rounds: int = VECTOR_ROUNDS) -> dict[str, Any]:
+def vector_throughput(steps: int, rounds: int = VECTOR_ROUNDS) -> dict[str, Any]:
     """Env steps per second of ``gymnasium.make_vec(mjcbf.ENV_ID, n, vectorization_mode="async",
     wrappers=[SafeActionWrapper])`` with the default filter in every sub-env, for n = 1 and 2
     workers: random actions (seed 0) from the env's random resets (autoreset), after 50 untimed
-    vector steps. Both vector envs stay open, and ``rounds`` timed rounds alternate between them
-    (``seconds`` of wall time per n in all), so that a change of load falls on both alike.
-    ``ratio_2_over_1``, the issue's "2 workers / 1", is the ratio of the total rates; the
-    ratio of each round is kept too, and their median."""
+    vector steps.
+
+    Both vector envs stay open and take ``steps`` timed vector steps each, in ``rounds`` rounds
+    that alternate between them (a change of load falls on both alike). Sub-env 0 gets the same
+    seed and actions in both, so it simulates the same trajectory: the two workers' run does the
+    one worker's work and a second sub-env's besides (the filter's cost varies a lot from state
+    to state, so equal times would not be equal work). ``ratio_2_over_1``, the issue's "2
+    workers / 1", is the ratio of the total rates; each round's ratio is kept too, and their
+    median."""
     import gymnasium as gym
 
+    rounds = max(1, min(rounds, steps))
+    per_round = [steps // rounds + (1 if k < steps % rounds else 0) for k in range(rounds)]
     vectors: dict[int, Any] = {}
-    steps = {n: 0 for n in VECTOR_WORKERS}
+    done = {n: 0 for n in VECTOR_WORKERS}
     busy = {n: 0.0 for n in VECTOR_WORKERS}
-    per_round: list[float] = []
+    ratios: list[float] = []
     actions = np.random.default_rng(0).uniform(-1.0, 1.0, (RANDOM_ACTIONS, max(VECTOR_WORKERS), 2))
     try:
         for n in VECTOR_WORKERS:
@@ -397,32 +404,32 @@ def vector_throughput(seconds: float, rounds: int = VECTOR_ROUNDS) -> dict[str, 
             vectors[n].reset(seed=0)
             for k in range(50):
                 vectors[n].step(actions[k, :n])
-        for _ in range(max(1, rounds)):
+        for count in per_round:
             rate = {}
             for n, envs in vectors.items():
-                count, tic = 0, time.perf_counter()
-                while time.perf_counter() - tic < seconds / max(1, rounds):
-                    envs.step(actions[(50 + steps[n] + count) % RANDOM_ACTIONS, :n])
-                    count += 1
+                tic = time.perf_counter()
+                for k in range(done[n], done[n] + count):
+                    envs.step(actions[(50 + k) % RANDOM_ACTIONS, :n])
                 elapsed = time.perf_counter() - tic
-                steps[n] += count
+                done[n] += count
                 busy[n] += elapsed
                 rate[n] = count * n / elapsed
-            per_round.append(rate[2] / rate[1])
+            ratios.append(rate[2] / rate[1])
     finally:
         for envs in vectors.values():
             envs.close()
-    rates = {str(n): steps[n] * n / busy[n] for n in VECTOR_WORKERS}
+    rates = {str(n): done[n] * n / busy[n] for n in VECTOR_WORKERS}
     ratio = rates["2"] / rates["1"]
     return {
         "label": 'gymnasium.make_vec(TwoLinkArm-v0, n, vectorization_mode="async", '
         "wrappers=[SafeActionWrapper]), default filter, random actions",
-        "seconds_per_n": seconds,
-        "rounds": max(1, rounds),
+        "vector_steps_per_n": steps,
+        "seconds_per_n": {str(n): busy[n] for n in VECTOR_WORKERS},
+        "rounds": rounds,
         "env_steps_per_s": rates,
         "ratio_2_over_1": ratio,
-        "ratio_per_round": per_round,
-        "ratio_median_of_rounds": float(np.median(per_round)),
+        "ratio_per_round": ratios,
+        "ratio_median_of_rounds": float(np.median(ratios)),
         "target": VECTOR_TARGET,
         "met": ratio >= VECTOR_TARGET,
     }

@@ -985,7 +985,7 @@ def run_benchmark(settings: Settings, peers: bool = True, progress: bool = True)
             record["info"]["physics_steps_per_env_step"] = counts[record["key"]]
     if progress:
         print("timing make_vec(async) with 1 and 2 workers ...", file=sys.stderr, flush=True)
-    vector = envstep.vector_throughput(0.5 if settings.quick else envstep.VECTOR_SECONDS)
+    vector = envstep.vector_throughput(40 if settings.quick else envstep.VECTOR_STEPS)
     answers = {}
     for key, problem in problems.items():
         data = state_data(problem.cbf.model, Q0, QD0)
