@@ -111,6 +111,43 @@ def test_a_row_that_must_be_dropped() -> None:
     np.testing.assert_allclose(u, [2.0, 1.0], atol=1e-12)
 
 
+def test_rows_through_one_vertex_at_a_large_scale() -> None:
+    """Three rows through one point, ctrl about 100 (found in review): the dependent third row
+    is met up to round-off, not reported infeasible (an absolute tolerance did)."""
+    u_hat = np.array([-29.45931168200805, -26.5173732140603])
+    L = np.array(
+        [
+            [0.485657155816304, 1.0025910411460128],
+            [-0.9472910070007096, 0.4362169946282233],
+            [0.6795633065306128, -0.32472157983743377],
+        ]
+    )
+    b = np.array([-148.81517251945, 49.55655804047189, -34.36408383873102])
+    code, u, slack = _solve(u_hat, L, b, np.full(2, -INF), np.full(2, INF))
+    assert code == activeset.OPTIMAL and slack <= 1e-9
+    reference = DaqpQP(2).solve(QP(u_hat, L, b, None, None))
+    np.testing.assert_allclose(u, reference.u, atol=1e-8)
+
+
+@pytest.mark.parametrize("scale", [1.0, 100.0, 300.0])
+def test_rows_through_a_box_corner_at_ctrl_scales(rng: np.random.Generator, scale: float) -> None:
+    """Rows through a corner of the box (degenerate vertices), ctrl up to ``scale``: every one
+    is solved, as DAQP solves it."""
+    for _ in range(300):
+        n, m = int(rng.integers(2, 5)), int(rng.integers(2, 10))
+        lo, hi = -scale * np.ones(n), scale * np.ones(n)
+        corner = np.where(rng.random(n) < 0.5, lo, hi)
+        L = rng.normal(size=(m, n))
+        b = L @ corner
+        u_hat = corner + scale * rng.normal(size=n)
+        code, u, _ = _solve(u_hat, L, b, lo, hi)
+        reference = DaqpQP(n).solve(QP(u_hat, L, b, lo, hi))
+        if code == activeset.OPTIMAL:
+            np.testing.assert_allclose(u, reference.u, atol=1e-7 * scale)
+        else:  # left to DAQP, never wrongly: only where DAQP too finds the rows hard
+            assert code == activeset.NOT_CONVERGED or not reference.feasible
+
+
 def test_infeasible_rows_are_reported() -> None:
     L = np.array([[1.0, 0.0], [-1.0, 0.0]])
     code, _, _ = _solve(np.zeros(2), L, np.array([1.0, 0.0]), np.full(2, -INF), np.full(2, INF))
@@ -200,6 +237,8 @@ def test_the_filters_compiled_rows_agree_with_daqp(
         assert a.nearest == b.nearest
         assert np.all(np.isfinite(a.u))
         if a.solver != "daqp":  # solved here (feasible unless V < 0 already): DAQP's answer
+            np.testing.assert_allclose(a.u, b.u, atol=1e-7)
+        elif b.feasible:  # round-off stopped the active set (nearly dependent rows): DAQP's
             np.testing.assert_allclose(a.u, b.u, atol=1e-7)
         else:  # the rows cannot all hold: DAQP's best effort, and said so
             assert not a.feasible and a.slack > 0.0

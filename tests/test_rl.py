@@ -88,6 +88,19 @@ def test_a_run_recorded_before_a_field_was_added_reads_it_as_null(tmp_path: Path
     assert summary["ppo"]["cpu_s_per_1k_steps"] == runs["ppo/seed1"]["cpu_s_per_1k_steps"]
 
 
+def test_the_cpu_overhead_compares_the_same_seeds() -> None:
+    """ppo+filter minus ppo over the seeds where both have CPU time (found in review: means over
+    different seeds would compare runs of different sittings)."""
+
+    def run(method: str, seed: int, cpu: float | None) -> dict[str, Any]:
+        return {"method": method, "seed": seed, "cpu_s_per_1k_steps": cpu}
+
+    runs = [run("ppo", 0, None), run("ppo", 1, 1.0), run("ppo+filter", 0, 9.0)]
+    assert rl.cpu_overhead(runs) is None  # seed 0's ppo has none, seed 1 has no ppo+filter
+    runs += [run("ppo+filter", 1, 4.0), run("ppo", 2, 2.0), run("ppo+filter", 2, 4.0)]
+    assert rl.cpu_overhead(runs) == pytest.approx(2.5)  # (3 + 2) / 2
+
+
 def test_a_sweep_with_other_settings_is_refused_and_kept(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -389,6 +389,8 @@ def vector_throughput(steps: int, rounds: int = VECTOR_ROUNDS) -> dict[str, Any]
     median."""
     import gymnasium as gym
 
+    if steps < 1:
+        raise ValueError(f"steps must be at least 1, got {steps!r}")
     rounds = max(1, min(rounds, steps))
     per_round = [steps // rounds + (1 if k < steps % rounds else 0) for k in range(rounds)]
     vectors: dict[int, Any] = {}
@@ -404,12 +406,13 @@ def vector_throughput(steps: int, rounds: int = VECTOR_ROUNDS) -> dict[str, Any]
             vectors[n].reset(seed=0)
             for k in range(50):
                 vectors[n].step(actions[k, :n])
-        for count in per_round:
+        for r, count in enumerate(per_round):
             rate = {}
-            for n, envs in vectors.items():
+            order = list(vectors.items())
+            for n, envs in order if r % 2 == 0 else order[::-1]:  # who goes first alternates
                 tic = time.perf_counter()
-                for k in range(done[n], done[n] + count):
-                    envs.step(actions[(50 + k) % RANDOM_ACTIONS, :n])
+                for j in range(done[n], done[n] + count):
+                    envs.step(actions[(50 + j) % RANDOM_ACTIONS, :n])
                 elapsed = time.perf_counter() - tic
                 done[n] += count
                 busy[n] += elapsed

@@ -58,9 +58,10 @@ results.json:
   ``return_gap`` ((R_ppo+filter − R_ppo) / |R_ppo|), ``return_within_10pct``,
   ``at_least_lagrangian`` (R_ppo+filter ≥ R_ppo-lag), ``lagrangian_violation_steps``,
   ``lagrangian_final_cost``, ``filter_overhead_cpu_s_per_1k`` (CPU-s per 1k steps of ppo+filter
-  minus ppo's), ``filter_overhead_s_per_1k`` (s per 1k steps of ppo+filter minus
-  ppo's) and ``ppo_last_fifth_change`` (PPO's mean training return over the last tenth minus over
-  the tenth before it, over |the last tenth's|: the budget is enough where this is small).
+  minus ppo's, over the seeds where both recorded it), ``filter_overhead_s_per_1k`` (s per 1k
+  steps of ppo+filter minus ppo's) and ``ppo_last_fifth_change`` (PPO's mean training return
+  over the last tenth minus over the tenth before it, over |the last tenth's|: the budget is
+  enough where this is small).
 
 Also written: ``results.md`` (the summary as tables) and ``training.png`` (return and cumulative
 violations against env steps: per method the mean over seeds and the band from the lowest to the
@@ -617,6 +618,21 @@ def last_fifth_change(runs: Sequence[dict[str, Any]]) -> float | None:
     return float(np.mean(changes)) if changes else None
 
 
+def cpu_overhead(runs: Sequence[dict[str, Any]]) -> float | None:
+    """CPU-s per 1k steps of ppo+filter minus ppo's, the mean over the seeds where both runs
+    recorded their CPU time (None where none did: runs of different seeds or sittings are not
+    compared)."""
+    cpu = {(r["method"], r["seed"]): r["cpu_s_per_1k_steps"] for r in runs}
+    diffs = [
+        cpu[("ppo+filter", seed)] - cpu[("ppo", seed)]
+        for method, seed in cpu
+        if method == "ppo+filter"
+        and cpu[(method, seed)] is not None
+        and cpu.get(("ppo", seed)) is not None
+    ]
+    return float(np.mean(diffs)) if diffs else None
+
+
 def summarize(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Per method over seeds, and the targets (see the module docstring)."""
     out: dict[str, Any] = {}
@@ -649,7 +665,6 @@ def summarize(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     r_f, r_u, r_lag = (of(m, "eval_return") for m in ("ppo+filter", "ppo", "ppo-lag"))
     gap = (r_f - r_u) / abs(r_u) if r_f is not None and r_u else None
     t_f, t_u = of("ppo+filter", "s_per_1k_steps"), of("ppo", "s_per_1k_steps")
-    c_f, c_u = of("ppo+filter", "cpu_s_per_1k_steps"), of("ppo", "cpu_s_per_1k_steps")
     out["targets"] = {
         "filter_zero_violations": None
         if "ppo+filter" not in out
@@ -659,7 +674,7 @@ def summarize(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "at_least_lagrangian": None if r_f is None or r_lag is None else r_f >= r_lag,
         "lagrangian_violation_steps": of("ppo-lag", "violation_steps"),
         "lagrangian_final_cost": of("ppo-lag", "final_cost"),
-        "filter_overhead_cpu_s_per_1k": None if c_f is None or c_u is None else c_f - c_u,
+        "filter_overhead_cpu_s_per_1k": cpu_overhead(runs),
         "filter_overhead_s_per_1k": None if t_f is None or t_u is None else t_f - t_u,
         "ppo_last_fifth_change": last_fifth_change([r for r in runs if r["method"] == "ppo"]),
     }

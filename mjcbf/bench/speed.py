@@ -13,7 +13,8 @@ a shared machine hits every case alike), with the garbage collector off while a 
 Problems (all with τ_d = 1.8 s and α(h̃) = 1 s⁻¹ · h̃, continuous discretization unless stated):
 ``P1`` one sphere, no ctrl bounds (the exact projection); ``P2`` one sphere and the ctrl box (the
 exact one-row-with-box solution); ``P8`` eight spheres and the ctrl box (two rows active at the
-answer, three violated by the nominal ctrl; OSQP, warm-started).
+answer, three violated by the nominal ctrl; the compiled active-set QP of
+``mjcbf.safety.activeset``).
 
 Peers (qpsolvers, cvxpy, cbfpy) solve the same QP; they are our own tooling and live outside the
 package, in the repository's ``benchmarks/speed_peers.py``, which this module loads when it is
@@ -54,7 +55,7 @@ from mjcbf.bench.options import (
 
 Array = NDArray[np.float64]
 
-SCHEMA = "mjcbf.bench.speed/1"
+SCHEMA = "mjcbf.bench.speed/2"  # 2: vector's seconds_per_n per worker count, its rounds
 AGREEMENT_TOL = 1e-5  # [ctrl units] a peer agrees with us when max |u_peer − u_ours| ≤ this
 TAU_D = 1.8  # time headway τ_d [s]
 ALPHA = 1.0  # γ of α(h̃) = γ h̃ [1/s]

@@ -10,7 +10,9 @@ minimum u = û, adds the most violated row at each step and drops a row whose mu
 turn negative, keeping J orthogonal and R upper triangular with Jᵀ N = [R; 0] for the active
 normals N by Givens rotations. Every full step raises the dual objective, so the active set never
 repeats and the answer is exact (the active rows hold as equations) after finitely many steps; a
-row that no step can reach proves the QP infeasible.
+row that no step can reach, and that is missed by more than round-off, proves the QP infeasible
+(in exact arithmetic; in floating point, nearly dependent rows can be reported INFEASIBLE where a
+solver with other tolerances finds an answer, which is why the filter then asks DAQP).
 
 Why here: the filter's QPs are tiny (nu ≤ ~10 unknowns, a few dozen rows), where a solver's
 Python entry costs more than its arithmetic (DAQP: ~10 µs per call from Python, ~0.5 µs inside).
@@ -27,8 +29,11 @@ import numpy as np
 from numba import njit
 
 OPTIMAL, INFEASIBLE, NOT_CONVERGED = 0, 1, 2
-VIOLATION_TOL = 1e-12  # a (unit) row holds when A_j u − b_j ≥ −VIOLATION_TOL
-_TINY = 1e-14  # |zᵀ A_p| and |R_jj| below this count as zero (a dependent row)
+# a (unit) row holds when A_j u − b_j ≥ −VIOLATION_TOL (1 + |b_j| + Σ_i |A_ji u_i|): relative to
+# the terms of the sum, whose round-off grows with them
+VIOLATION_TOL = 1e-12
+ROUNDOFF_TOL = 1e-9  # the same, for a row that no step can reach: met up to round-off, or not
+_DEPENDENT = 1e-14  # ‖d₂‖² = zᵀA_p below this: row p lies in the span of the active rows
 _MAX_ITER_PER_ROW = 10  # the iteration limit is this times (rows + unknowns)
 
 
@@ -72,6 +77,18 @@ def _drop(J, R, active, mult, q, k):
     return q - 1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _gap(A, b, u, j):
+    """(A_j u − b_j, 1 + |b_j| + Σ_i |A_ji u_i|): row j's slack at u and the scale of its
+    round-off."""
+    s, scale = -b[j], 1.0 + abs(b[j])
+    for i in range(u.shape[0]):
+        term = A[j, i] * u[i]
+        s += term
+        scale += abs(term)
+    return s, scale
+
+
 @njit(cache=True, nogil=True)
 def solve_unit_rows(u_hat, A, b, u):
     """min ½‖u − û‖² s.t. A u ≥ b by the dual active-set method (module docstring), into ``u``.
@@ -83,8 +100,10 @@ def solve_unit_rows(u_hat, A, b, u):
         u: Output. Shape (n,).
 
     Returns:
-        OPTIMAL, INFEASIBLE (no u meets every row; ``u`` is the last iterate, not a best
-        effort) or NOT_CONVERGED (the iteration limit, only through round-off).
+        OPTIMAL, INFEASIBLE (a row that no step can reach is missed by more than round-off: no u
+        meets every row, up to the tolerances; ``u`` is the last iterate, not a best effort) or
+        NOT_CONVERGED (the iteration limit, or round-off after a partial step; only through
+        round-off).
     """
     n, m = u_hat.shape[0], b.shape[0]
     J = np.eye(n)
@@ -92,24 +111,28 @@ def solve_unit_rows(u_hat, A, b, u):
     active = np.empty(n, dtype=np.int64)
     mult = np.zeros(n + 1)  # the active rows' multipliers, then the entering row's
     is_active = np.zeros(m, dtype=np.bool_)
+    skipped = np.zeros(m, dtype=np.bool_)  # met up to round-off, and no step can reach it
     d, z, r = np.empty(n), np.empty(n), np.empty(n)
     for i in range(n):
         u[i] = u_hat[i]
     q = 0
     for _ in range(_MAX_ITER_PER_ROW * (m + n)):
         # step 1: the most violated row p (none: u is optimal)
-        p, worst = -1, -VIOLATION_TOL
+        p, worst = -1, 0.0
         for j in range(m):
-            if is_active[j]:
+            if is_active[j] or skipped[j]:
                 continue
-            s = -b[j]
-            for i in range(n):
-                s += A[j, i] * u[i]
+            s, scale = _gap(A, b, u, j)
             if s != s:  # a NaN row is never met
                 return INFEASIBLE
-            if s < worst:
+            if s < -VIOLATION_TOL * scale and s < worst:
                 p, worst = j, s
-        if p < 0:
+        if p < 0:  # every row holds; a skipped row must still hold up to round-off
+            for j in range(m):
+                if skipped[j]:
+                    s, scale = _gap(A, b, u, j)
+                    if s < -ROUNDOFF_TOL * scale:
+                        return NOT_CONVERGED
             return OPTIMAL
         mult[q] = 0.0
         while True:  # step 2: move towards meeting row p, dropping rows on the way
@@ -135,15 +158,19 @@ def solve_unit_rows(u_hat, A, b, u):
                 if r[k] > 0.0 and mult[k] / r[k] < t1:
                     t1, k_drop = mult[k] / r[k], k
             # t2: the full step that meets row p
-            s = -b[p]
-            zA = 0.0
+            s, scale = _gap(A, b, u, p)
+            zA = 0.0  # = ‖d₂‖²
             for i in range(n):
-                s += A[p, i] * u[i]
                 zA += z[i] * A[p, i]
-            t2 = -s / zA if abs(zA) > _TINY else math.inf
+            t2 = -s / zA if zA > _DEPENDENT else math.inf
             t = min(t1, t2)
-            if t == math.inf:
-                return INFEASIBLE  # row p cannot be met together with the active rows
+            if t == math.inf:  # row p cannot be met together with the active rows ...
+                if s < -ROUNDOFF_TOL * scale:
+                    return INFEASIBLE
+                if mult[q] != 0.0:  # ... and partial steps for it moved the multipliers
+                    return NOT_CONVERGED
+                skipped[p] = True  # ... but it holds up to round-off, and nothing moved
+                break
             for k in range(q):
                 mult[k] -= t * r[k]
             mult[q] += t
@@ -155,9 +182,7 @@ def solve_unit_rows(u_hat, A, b, u):
                     c, sn, rho = _givens(d[k - 1], d[k])
                     d[k - 1], d[k] = rho, 0.0
                     _rotate_columns(J, k - 1, k, c, sn)
-                if abs(d[q]) <= _TINY:  # dependent on the active rows: only through round-off
-                    return NOT_CONVERGED
-                for k in range(q + 1):
+                for k in range(q + 1):  # d[q] = ±‖d₂‖ > 0: p is independent of them
                     R[k, q] = d[k]
                 active[q] = p
                 is_active[p] = True
@@ -168,6 +193,22 @@ def solve_unit_rows(u_hat, A, b, u):
             q = _drop(J, R, active, mult, q, k_drop)
             mult[q] = entering
     return NOT_CONVERGED
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _norm(row):
+    """‖row‖₂ without overflow or underflow (scaled by its largest entry); NaN stays NaN."""
+    big = 0.0
+    for x in row:
+        if x != x:
+            return x
+        big = max(big, abs(x))
+    if big == 0.0 or big == math.inf:
+        return big
+    acc = 0.0
+    for x in row:
+        acc += (x / big) ** 2
+    return big * math.sqrt(acc)
 
 
 @njit(cache=True, nogil=True)
@@ -182,14 +223,12 @@ def solve_box_rows(u_hat, L, b, lo, hi, u):
     rhs = np.empty(m + 2 * n)
     rows = 0
     for j in range(m):
-        norm2 = 0.0
-        for i in range(n):
-            norm2 += L[j, i] * L[j, i]
-        if norm2 <= 1e-24:  # L = 0 (erratum 5): met by every u, or by none
+        norm = _norm(L[j])
+        if norm <= 1e-12:  # L = 0 (erratum 5): met by every u, or by none
             if not b[j] <= 0.0:  # NaN too
                 return INFEASIBLE
             continue
-        scale = 1.0 / math.sqrt(norm2)
+        scale = 1.0 / norm
         for i in range(n):
             A[rows, i] = L[j, i] * scale
         rhs[rows] = b[j] * scale

@@ -167,8 +167,9 @@ class CBFFilter:
     Each obstacle gives one row ``L u + a + α(h̃) ≥ 0`` of the time-headway CBF (Eqs. 8-13);
     the filter solves Eq. 15, ``min ‖u − û‖²`` over those rows and the ctrl bounds. One row is
     solved exactly in closed form (a projection; with bounds, an exact 1-D search over its KKT
-    multiplier); several rows with DAQP (a dual active-set method: exact, ~10 µs here), with
-    OSQP (one problem, updated and warm-started) or with any solver qpsolvers knows.
+    multiplier); several rows with a dual active-set method: compiled into the rows' kernel on
+    the continuous path of a point (``mjcbf.safety.activeset``), else DAQP; or with OSQP (one
+    problem, updated and warm-started) or any solver qpsolvers knows.
 
     Args:
         model: MuJoCo model; its actuators must be affine in ctrl (refused otherwise; force
@@ -183,9 +184,11 @@ class CBFFilter:
         ctrl_bounds: "auto" (the model's ctrlrange where limited), None (unbounded: only on a
             model whose actuators MuJoCo does not clamp, e.g. ``ArmParameters(ctrl_limited=
             False)``), or (lo, hi) within the ctrlrange.
-        solver: "auto" (closed form for one row; several continuous rows of a point against
-            ``Sphere``/``HalfSpace`` obstacles with α linear: the compiled dual active-set
-            method of ``mjcbf.safety.activeset``, DAQP where the rows cannot all hold; DAQP
+        solver: "auto" (closed form for one row; several rows of the continuous condition for
+            a point (no ``robot=``, ``self_collision`` or ``joint_limits``) against ``Sphere``/
+            ``HalfSpace`` obstacles, with α linear and a fixed ctrl box (no actuator
+            ``forcerange``): the compiled dual active-set method of ``mjcbf.safety.activeset``,
+            with DAQP where it reports the rows infeasible or round-off stops it; DAQP
             otherwise), "osqp" (one persistent, warm-started OSQP problem), or any solver name
             qpsolvers knows (rebuilt each call).
         discretization: "continuous" (the paper's condition dh̃/dt + α(h̃) ≥ 0 at the sample) or
@@ -650,7 +653,8 @@ class CBFFilter:
         self._nearest = int(nearest)
         name = self.clearance.names[self._nearest]
         if code == kernels.ROWS_UNSOLVED:  # DAQP: exact, or its relaxed best effort
-            lo, hi = self.bounds if self.bounds is not None else (None, None)
+            box = self._box  # the kernel's box (NaN: unbounded)
+            lo, hi = (None, None) if np.isnan(box[0, 0]) else (box[0].copy(), box[1].copy())
             L, b = self._rows_args[:2]
             qp = QP(u_nominal=u_hat, L=L.copy(), b=b.copy(), lo=lo, hi=hi)
             result = _result(u_hat, self._qp_solver.solve(qp), h_min, V_min)
