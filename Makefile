@@ -98,7 +98,7 @@ bench: setup
 	  --out benchmarks/results/rl-variants/lag-lr0.2
 	$(PY) -m mjcbf.cli bench rl --seeds 5 --methods ppo --timesteps 300000 --workers 2 \
 	  --out benchmarks/results/rl-budget
-	$(PY) -m mjcbf.cli bench rl --seeds 5 --methods ppo --timesteps 1000000 --workers 2 \
+	$(PY) -m mjcbf.cli bench rl --seeds 5 --timesteps 1000000 --workers 2 \
 	  --out benchmarks/results/rl-budget-1m
 	$(PY) -m mjcbf.cli bench violations --suite wholebody --env mjcbf/Arm7-v0 --robot link1 \
 	  --obstacle obstacle --episodes 1000 --duration 2 --force --out benchmarks/results/wholebody
