@@ -148,6 +148,34 @@ def test_rows_through_a_box_corner_at_ctrl_scales(rng: np.random.Generator, scal
             assert code == activeset.NOT_CONVERGED or not reference.feasible
 
 
+def test_a_skipped_row_is_missed_by_at_most_its_roundoff_band() -> None:
+    """Two nearly opposite rows at ctrl 100 (found in review): the second cannot be reached and
+    is skipped, missed by 1.5e-7 = 1.5e-9 of its scale; OPTIMAL then means that band, so the
+    filter's kernel, whose answers must hold within FEASIBILITY_TOL, hands it to DAQP."""
+    eps, x0, y, v = 5e-8, 100.0, 100.0, 1.5e-7
+    L = np.array([[1.0, 0.0], [-math.cos(eps), -math.sin(eps)]])
+    b = np.array([x0, -(x0 + y * eps - v)])
+    code, u, slack = _solve(np.array([x0 - 1.0, y]), L, b, np.full(2, -INF), np.full(2, INF))
+    assert code == activeset.OPTIMAL
+    scale = 1.0 + abs(b[1]) + np.abs(L[1] * u).sum()
+    assert kernels.FEASIBILITY_TOL < slack <= activeset.ROUNDOFF_TOL * scale
+
+
+def test_an_infinite_or_overflowing_row_is_never_met() -> None:
+    """b = inf, or a right-hand side that overflows when the row is scaled to unit norm (found
+    in review: an uncapped scale let them pass)."""
+    u = np.empty(2)
+    assert (
+        activeset.solve_unit_rows(np.zeros(2), np.array([[1.0, 0.0]]), np.array([INF]), u)
+        == activeset.INFEASIBLE
+    )
+    code, _, _ = _solve(
+        np.zeros(2), np.array([[1e-11, 0.0], [0.0, 1.0]]), np.array([1e300, 0.0]),
+        np.full(2, -INF), np.full(2, INF),
+    )  # fmt: skip
+    assert code == activeset.INFEASIBLE
+
+
 def test_infeasible_rows_are_reported() -> None:
     L = np.array([[1.0, 0.0], [-1.0, 0.0]])
     code, _, _ = _solve(np.zeros(2), L, np.array([1.0, 0.0]), np.full(2, -INF), np.full(2, INF))

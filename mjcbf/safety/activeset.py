@@ -32,7 +32,8 @@ OPTIMAL, INFEASIBLE, NOT_CONVERGED = 0, 1, 2
 # a (unit) row holds when A_j u − b_j ≥ −VIOLATION_TOL (1 + |b_j| + Σ_i |A_ji u_i|): relative to
 # the terms of the sum, whose round-off grows with them
 VIOLATION_TOL = 1e-12
-ROUNDOFF_TOL = 1e-9  # the same, for a row that no step can reach: met up to round-off, or not
+ROUNDOFF_TOL = 1e-9  # the same, for a row that no step can reach: skipped within it, or not
+_LARGE = 1e300  # the scale of a row's round-off is capped here (an inf b_j stays violated)
 _DEPENDENT = 1e-14  # ‖d₂‖² = zᵀA_p below this: row p lies in the span of the active rows
 _MAX_ITER_PER_ROW = 10  # the iteration limit is this times (rows + unknowns)
 
@@ -79,14 +80,14 @@ def _drop(J, R, active, mult, q, k):
 
 @njit(cache=True, nogil=True, inline="always")
 def _gap(A, b, u, j):
-    """(A_j u − b_j, 1 + |b_j| + Σ_i |A_ji u_i|): row j's slack at u and the scale of its
-    round-off."""
+    """(A_j u − b_j, min(1 + |b_j| + Σ_i |A_ji u_i|, ``_LARGE``)): row j's slack at u and the
+    scale of its round-off (capped, so that an infinite slack never passes the test)."""
     s, scale = -b[j], 1.0 + abs(b[j])
     for i in range(u.shape[0]):
         term = A[j, i] * u[i]
         s += term
         scale += abs(term)
-    return s, scale
+    return s, min(scale, _LARGE)
 
 
 @njit(cache=True, nogil=True)
@@ -95,12 +96,16 @@ def solve_unit_rows(u_hat, A, b, u):
 
     Args:
         u_hat: û. Shape (n,).
-        A: The rows, best scaled to unit norm (the violation test is absolute). Shape (m, n).
+        A: The rows, best scaled to unit norm (the violation test is relative to the terms of
+            A_j u − b_j, not to ‖A_j‖). Shape (m, n).
         b: Right-hand sides. Shape (m,).
         u: Output. Shape (n,).
 
     Returns:
-        OPTIMAL, INFEASIBLE (a row that no step can reach is missed by more than round-off: no u
+        OPTIMAL (every row holds within ``VIOLATION_TOL`` of its scale, a skipped row within
+        ``ROUNDOFF_TOL``: ``kernels.filter_rows`` hands an answer that misses a row by more
+        than ``FEASIBILITY_TOL`` to DAQP), INFEASIBLE (a row that no step can reach is missed by
+        more than round-off: no u
         meets every row, up to the tolerances; ``u`` is the last iterate, not a best effort) or
         NOT_CONVERGED (the iteration limit, or round-off after a partial step; only through
         round-off).
@@ -111,7 +116,7 @@ def solve_unit_rows(u_hat, A, b, u):
     active = np.empty(n, dtype=np.int64)
     mult = np.zeros(n + 1)  # the active rows' multipliers, then the entering row's
     is_active = np.zeros(m, dtype=np.bool_)
-    skipped = np.zeros(m, dtype=np.bool_)  # met up to round-off, and no step can reach it
+    skipped = np.zeros(m, dtype=np.bool_)  # missed within ROUNDOFF_TOL, no step can reach it
     d, z, r = np.empty(n), np.empty(n), np.empty(n)
     for i in range(n):
         u[i] = u_hat[i]
@@ -127,7 +132,7 @@ def solve_unit_rows(u_hat, A, b, u):
                 return INFEASIBLE
             if s < -VIOLATION_TOL * scale and s < worst:
                 p, worst = j, s
-        if p < 0:  # every row holds; a skipped row must still hold up to round-off
+        if p < 0:  # every row holds; a skipped row must still be within ROUNDOFF_TOL
             for j in range(m):
                 if skipped[j]:
                     s, scale = _gap(A, b, u, j)
@@ -169,7 +174,7 @@ def solve_unit_rows(u_hat, A, b, u):
                     return INFEASIBLE
                 if mult[q] != 0.0:  # ... and partial steps for it moved the multipliers
                     return NOT_CONVERGED
-                skipped[p] = True  # ... but it holds up to round-off, and nothing moved
+                skipped[p] = True  # ... but it misses by less than ROUNDOFF_TOL, nothing moved
                 break
             for k in range(q):
                 mult[k] -= t * r[k]
@@ -182,7 +187,7 @@ def solve_unit_rows(u_hat, A, b, u):
                     c, sn, rho = _givens(d[k - 1], d[k])
                     d[k - 1], d[k] = rho, 0.0
                     _rotate_columns(J, k - 1, k, c, sn)
-                for k in range(q + 1):  # d[q] = ±‖d₂‖ > 0: p is independent of them
+                for k in range(q + 1):  # |d[q]| = ‖d₂‖ > 0: p is independent of them
                     R[k, q] = d[k]
                 active[q] = p
                 is_active[p] = True

@@ -23,6 +23,7 @@ _NORM_EPS = 1e-12  # ‖L‖² below this counts as L = 0 (erratum 5)
 _STEER_EPS = 1e-6  # |L_i| below this: coordinate i does not steer the row
 MAX_VALUE = 1e10  # mjMAXVAL: MuJoCo resets the data beyond it (qpos, qvel, qacc), zeroes a ctrl
 _LARGEST = 1.7976931348623157e308  # the largest float: |x| ≤ it means x is finite
+FEASIBILITY_TOL = 1e-7  # [m/s] a row holds when L u − b ≥ −FEASIBILITY_TOL (the one owner)
 # filter_rows: the active-set answer, none (use DAQP), or one MuJoCo would not apply (4)
 ROWS_SOLVED, ROWS_UNSOLVED, ROWS_UNAPPLICABLE = 0, 1, 4
 
@@ -265,11 +266,12 @@ def filter_rows(
     its first entry is NaN) by the dual active-set method (``mjcbf.safety.activeset``) into
     ``u``. The arguments from ``L`` on are the same at every call (the caller keeps them as one
     tuple). Returns (code, slack, ‖u − û‖, min h̃, min V, index of the least V): code
-    ROWS_SOLVED (u is the answer; slack = max(0, max_r b_r − L_r u)), ROWS_UNAPPLICABLE (the
-    answer, beyond ±``MAX_VALUE``: MuJoCo would zero it), ROWS_UNSOLVED (the rows cannot all
-    hold, or round-off stopped the method: u is no answer, the caller solves the rows
-    otherwise), or as :func:`filter_one_row`, 2 (û not a ctrl MuJoCo applies) and 3 (a state
-    MuJoCo would reset, or rows beyond float range); nothing solved for 2 and 3."""
+    ROWS_SOLVED (u is the answer; slack = max(0, max_r b_r − L_r u) ≤ ``FEASIBILITY_TOL``),
+    ROWS_UNAPPLICABLE (the answer, beyond ±``MAX_VALUE``: MuJoCo would zero it), ROWS_UNSOLVED
+    (the rows cannot all hold, round-off stopped the method, or its answer misses a row by
+    more than ``FEASIBILITY_TOL``: u is no answer, the caller solves the rows otherwise), or as
+    :func:`filter_one_row`, 2 (û not a ctrl MuJoCo applies) and 3 (a state MuJoCo would reset,
+    or rows beyond float range); nothing solved for 2 and 3."""
     if not within(u_hat, MAX_VALUE):
         return 2, 0.0, 0.0, 0.0, 0.0, 0
     if not (within(qpos, MAX_VALUE) and within(qvel, MAX_VALUE)):
@@ -287,7 +289,7 @@ def filter_rows(
     for i in range(nu):
         correction += (u[i] - u_hat[i]) ** 2
     nearest = np.argmin(V)
-    if code != activeset.OPTIMAL:
+    if code != activeset.OPTIMAL or not slack <= FEASIBILITY_TOL:  # a row missed: DAQP decides
         return ROWS_UNSOLVED, slack, math.sqrt(correction), h.min(), V[nearest], nearest
     if not within(u, MAX_VALUE):  # an answer MuJoCo would zero: no answer
         return ROWS_UNAPPLICABLE, slack, math.sqrt(correction), h.min(), V[nearest], nearest

@@ -26,7 +26,7 @@ from mjcbf.safety import kernels
 Array = NDArray[np.float64]
 
 NORM_EPS = 1e-12  # ‖L‖² below this counts as L = 0 (erratum 5): the row cannot be steered
-FEASIBILITY_TOL = 1e-7  # [m/s] a row holds when L u − b ≥ −FEASIBILITY_TOL
+FEASIBILITY_TOL = kernels.FEASIBILITY_TOL  # [m/s] a row holds when L u − b ≥ −FEASIBILITY_TOL
 SLACK_WEIGHT = 1e6  # weight ρ of the squared slack that relaxes infeasible rows
 
 
