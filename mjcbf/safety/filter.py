@@ -320,7 +320,9 @@ class CBFFilter:
         # the several-rows kernel's fixed arguments: its outputs L, b, h̃, V (reused: no result
         # refers to them), the obstacles, τ_d, γ and the box
         buffers = (np.empty((m, self.nu)), np.empty(m), np.empty(m), np.empty(m))
-        self._rows_args = (*buffers, *self._compiled, self.tau_d, gain or 0.0, self._box)
+        unbounded = np.array([np.full(self.nu, -np.inf), np.full(self.nu, np.inf)])
+        rows_box = unbounded if self.bounds is None else self._box  # ±inf: made once, not per call
+        self._rows_args = (*buffers, *self._compiled, self.tau_d, gain or 0.0, rows_box)
         self._one_row_solver = "closed_form" if self.bounds is None else "closed_form_box"
         self._last_u: Array | None = None
         self._nearest = 0  # the barrier of least V at the last call

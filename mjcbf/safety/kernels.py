@@ -262,8 +262,8 @@ def filter_rows(
     p, jacs, qpos, qvel, sol, u_hat, u, L, b, h, V, kinds, geoms, dims, sizes, tau_d, gamma, box
 ):
     """Several obstacles in one call: every row (Eqs. 8-13, α(h̃) = γ h̃) into L, b, h, V (see
-    :func:`cbf_rows`), then the QP (Eq. 15) inside ``box`` (shape (2, nu): lo, hi; unbounded when
-    its first entry is NaN) by the dual active-set method (``mjcbf.safety.activeset``) into
+    :func:`cbf_rows`), then the QP (Eq. 15) inside ``box`` (shape (2, nu): lo, hi; ±inf where
+    unbounded) by the dual active-set method (``mjcbf.safety.activeset``) into
     ``u``. The arguments from ``L`` on are the same at every call (the caller keeps them as one
     tuple). Returns (code, slack, ‖u − û‖, min h̃, min V, index of the least V): code
     ROWS_SOLVED (u is the answer; slack = max(0, max_r b_r − L_r u) ≤ ``FEASIBILITY_TOL``),
@@ -281,8 +281,6 @@ def filter_rows(
         return 3, 0.0, 0.0, 0.0, 0.0, 0
     nu = u_hat.shape[0]
     lo, hi = box[0], box[1]
-    if math.isnan(lo[0]):
-        lo, hi = np.full(nu, -np.inf), np.full(nu, np.inf)
     code = activeset.solve_box_rows(u_hat, L, b, lo, hi, u)
     slack = clip_and_slack(u, L, b, lo, hi, u)  # u stays in the box despite round-off
     correction = 0.0
