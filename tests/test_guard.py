@@ -151,6 +151,29 @@ def test_the_time_headway_of_a_filter_cannot_be_reassigned() -> None:
     env.close()
 
 
+def test_alpha_and_the_bounds_of_a_filter_cannot_be_reassigned_or_written() -> None:
+    """Assigning ``cbf.alpha`` or ``cbf.bounds``, or writing into the bounds' arrays, once
+    changed some paths and not others (the conditions and the compiled kernels keep copies made
+    at construction). The caller's own arrays stay writable."""
+    model = build_model(ArmParameters(gear=40.0))
+    lo, hi = np.array([-0.5, -0.5]), np.array([0.5, 0.5])
+    cbf = CBFFilter(model, [OBSTACLE], alpha=2.0, ctrl_bounds=(lo, hi))
+    alpha = cbf.alpha
+    with pytest.raises(FrozenAttributeError, match="alpha="):
+        cbf.alpha = lambda h: 10.0 * h
+    with pytest.raises(FrozenAttributeError, match="ctrl_bounds="):
+        cbf.bounds = None
+    assert cbf.alpha is alpha and cbf.alpha(0.5) == 1.0
+    assert cbf.bounds is not None
+    for side in cbf.bounds:
+        with pytest.raises(ValueError, match="read-only"):
+            side[0] = 10.0
+    assert cbf.bounds[0].tolist() == [-0.5, -0.5] and cbf.bounds[1].tolist() == [0.5, 0.5]
+    lo[0] = -0.25  # the caller's array: still its own, and writable
+    assert cbf.bounds[0][0] == -0.5
+    assert "Eq. 8" in (type(cbf).tau_d.__doc__ or "")
+
+
 def test_unbounded_or_wider_bounds_on_a_ctrl_limited_model_are_refused() -> None:
     """MuJoCo clamps ctrl to the ctrlrange: before issue 12, ctrl_bounds=None there reported
     every step feasible while the clamped arm entered the obstacle."""

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidParameterError, UnknownNameError, UnsupportedModelError
 from mjcbf.safety import kernels
+from mjcbf.safety.views import DataViews
 
 Array = NDArray[np.float64]
 
@@ -156,11 +157,15 @@ class ActuatorMap:
         force = self.bias_force(data)
         return np.asarray(self.moment(data).T @ force + self.gravcomp * data.qfrc_gravcomp)
 
-    def nonctrl_forces(self, data: mujoco.MjData, out: Array) -> Array:
+    def nonctrl_forces(
+        self, data: mujoco.MjData, out: Array, forces: tuple[Array, Array] | None = None
+    ) -> Array:
         """c of ``M q̈ = B u + c`` into ``out`` [N m], shape (nv,): every generalized force that
         is not proportional to ctrl, c = qfrc_smooth − qfrc_actuator + c_act (the one place c is
-        computed; valid after ``mj_forward``)."""
-        np.subtract(data.qfrc_smooth, data.qfrc_actuator, out=out)
+        computed; valid after ``mj_forward``). ``forces``: (qfrc_smooth, qfrc_actuator) of
+        ``data``, where the caller keeps their views (``DataViews``)."""
+        smooth, actuator = (data.qfrc_smooth, data.qfrc_actuator) if forces is None else forces
+        np.subtract(smooth, actuator, out=out)
         if self.has_bias:
             out += self.c_act(data)
         return out
@@ -229,6 +234,7 @@ class PointDynamics(AffineDynamics):
         super().__init__(model)
         self.jacs = np.zeros((6, model.nv))  # rows: J, then J̇ (mj_jacDot)
         self._jacp, self._jacdot = self.jacs[:3], self.jacs[3:]
+        self._views = DataViews()  # what prepare reads of each data (_point_views)
 
     def __setstate__(self, state: dict[str, object]) -> None:
         """After unpickling: the row buffers are views again (pickle copies them apart)."""
@@ -247,29 +253,33 @@ class PointDynamics(AffineDynamics):
             mujoco.mj_jacBody(self.model, data, self._jacp, None, self.id)
         return self._jacp
 
-    def prepare(self, data: mujoco.MjData) -> Array:
+    def prepare(self, data: mujoco.MjData) -> tuple[Array, Array, Array]:
         """Run the MuJoCo queries into the reused buffers ``jacs`` (J, J̇) and ``sol``
-        (M⁻¹[Bᵀ; cᵀ]); return p [m] (a view). Valid after ``mj_forward``. The filter's hot path:
-        the calls are written out rather than through ``position``/``jacobian``."""
+        (M⁻¹[Bᵀ; cᵀ]); return (p [m], qpos, qvel), views of ``data`` (``DataViews``). Valid
+        after ``mj_forward``. The filter's hot path: the calls are written out rather than
+        through ``position``/``jacobian``."""
         m = self.model
+        p, qpos, qvel, smooth, actuator = self._views(data, self._point_views)
         if self.kind == "site":
-            p = data.site_xpos[self.id]
             mujoco.mj_jacSite(m, data, self._jacp, None, self.id)
         else:
-            p = data.xpos[self.id]
             mujoco.mj_jacBody(m, data, self._jacp, None, self.id)
         mujoco.mj_jacDot(m, data, self._jacdot, None, p, self.body)
         # solve(data) written out: the paper's hot path
         if not self.actuators.constant or self._pinned_last:
             self._rhs[: self._nu] = self.actuators.B(data).T
             self._pinned_last = False
-        self.actuators.nonctrl_forces(data, self._c)
+        self.actuators.nonctrl_forces(data, self._c, (smooth, actuator))
         mujoco.mj_solveM(m, data, self.sol, self._rhs)
-        return p
+        return p, qpos, qvel
+
+    def _point_views(self, data: mujoco.MjData) -> tuple[Array, ...]:
+        """(p, qpos, qvel, qfrc_smooth, qfrc_actuator): the views ``prepare`` reads."""
+        return self.position(data), data.qpos, data.qvel, data.qfrc_smooth, data.qfrc_actuator
 
     def evaluate(self, data: mujoco.MjData) -> PointState:
         """Everything the barriers need at the current state (valid after ``mj_forward``)."""
-        p = self.prepare(data).copy()
+        p = self.prepare(data)[0].copy()
         nu = self._nu
         s = PointState(
             p=p, v=np.zeros(3), jdot_qdot=np.zeros(3), JMinvB=np.zeros((3, nu)), JMinvc=np.zeros(3)

@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.errors import FrozenAttributeError, InvalidActionError, InvalidParameterError
+from mjcbf.errors import InvalidActionError, InvalidParameterError
 from mjcbf.safety import kernels
 from mjcbf.safety.barriers import (
     BarrierRow,
@@ -40,7 +40,7 @@ from mjcbf.safety.geometry import (
     resolve_robot,
     self_collision_pairs,
 )
-from mjcbf.safety.guard import ModelCheck, OneCallAtATime
+from mjcbf.safety.guard import Frozen, ModelCheck, OneCallAtATime
 from mjcbf.safety.qp import (
     FEASIBILITY_TOL,
     QP,
@@ -229,7 +229,7 @@ class CBFFilter:
         self._tau_d = tau_d = positive("time_headway", time_headway, "[s]")
         if not callable(alpha):
             alpha = positive("alpha", alpha, valid=_ALPHA_VALID)
-        self.alpha = _alpha_function(alpha)
+        self._alpha = _alpha_function(alpha)
         if point is not None:
             text("point", point, "a site or body name (str) or None")
         if robot is not None and not isinstance(robot, Subtree):
@@ -256,7 +256,7 @@ class CBFFilter:
             model, self.dynamics, self._obstacles, robot, self_collision, joint_limits
         )
         self.clearance = Clearance(model, barriers)
-        self.bounds = resolve_ctrl_bounds(model, ctrl_bounds)
+        self._bounds = _read_only(resolve_ctrl_bounds(model, ctrl_bounds))
         self.box = CtrlBox(model, self.dynamics.actuators, self.bounds)
         self.nu = model.nu
         self.discretization = discretization
@@ -317,12 +317,12 @@ class CBFFilter:
         self._several_rows = gain is not None and m > 1
         # the ctrl box of the compiled paths: NaN = unbounded
         self._box = np.full((2, self.nu), np.nan) if self.bounds is None else np.array(self.bounds)
-        # the several-rows kernel's fixed arguments: its outputs L, b, h̃, V (reused: no result
-        # refers to them), the obstacles, τ_d, γ and the box
-        buffers = (np.empty((m, self.nu)), np.empty(m), np.empty(m), np.empty(m))
+        # the several-rows kernel's fixed arguments: its outputs L, b, h̃, V in one buffer
+        # (kernels.rows_parts; reused: no result refers to them), the obstacles, τ_d, γ, the box
+        rows = np.empty(m * (self.nu + 3))
         unbounded = np.array([np.full(self.nu, -np.inf), np.full(self.nu, np.inf)])
         rows_box = unbounded if self.bounds is None else self._box  # ±inf: made once, not per call
-        self._rows_args = (*buffers, *self._compiled, self.tau_d, gain or 0.0, rows_box)
+        self._rows_args = (rows, *self._compiled, self.tau_d, gain or 0.0, rows_box)
         self._one_row_solver = "closed_form" if self.bounds is None else "closed_form_box"
         self._last_u: Array | None = None
         self._nearest = 0  # the barrier of least V at the last call
@@ -335,30 +335,28 @@ class CBFFilter:
         else:
             self._qp_solver = QpsolversQP(solver)
 
-    @property
-    def tau_d(self) -> float:
-        """τ_d, the time headway of h̃ = V + τ_d V̇ (Eq. 8) [s] (fixed: assigning raises)."""
-        return self._tau_d
-
-    @tau_d.setter
-    def tau_d(self, value: object) -> None:
-        raise FrozenAttributeError(
-            "CBFFilter.tau_d is fixed at construction (the sampled-data prediction and the "
-            "compiled rows are built with it): build a new filter with time_headway="
-        )
-
-    @property
-    def obstacles(self) -> tuple[Obstacle, ...]:
-        """The obstacles the filter was built for (fixed: assigning raises)."""
-        return self._obstacles
-
-    @obstacles.setter
-    def obstacles(self, value: object) -> None:
-        raise FrozenAttributeError(
-            "CBFFilter.obstacles is fixed at construction (its barriers, kernels and scratch are "
-            "built from it): build a new filter, or give an obstacle that moves as a geom of the "
-            "model, mjcbf.Geom(name), which the filter follows at every call"
-        )
+    # fixed at construction (mjcbf.safety.guard.Frozen): the conditions, the kernels and the
+    # scratch keep what they were built with, so assigning raises FrozenAttributeError
+    tau_d = Frozen[float](
+        "τ_d, the time headway of h̃ = V + τ_d V̇ (Eq. 8) [s].",
+        "the sampled-data prediction and the compiled rows are built with it; build a new filter "
+        "with time_headway=",
+    )
+    alpha = Frozen[Callable[[float], float]](
+        "α of the condition ḣ̃ ≥ −α(h̃) (Eq. 14), as a function of h̃ [m] [m/s].",
+        "the conditions and the compiled rows are built with it; build a new filter with alpha=",
+    )
+    bounds = Frozen[tuple[Array, Array] | None](
+        "The static ctrl bounds (lo, hi) [ctrl units] (read-only arrays), or None (unbounded).",
+        "the ctrl box, the shield and the compiled paths are built with them; build a new filter "
+        "with ctrl_bounds=",
+    )
+    obstacles = Frozen[tuple[Obstacle, ...]](
+        "The obstacles the filter was built for.",
+        "its barriers, kernels and scratch are built from them; build a new filter, or give an "
+        "obstacle that moves as a geom of the model, mjcbf.Geom(name), which the filter follows "
+        "at every call",
+    )
 
     def adopt(self, data: mujoco.MjData) -> None:
         """Accept ``data`` although its ``model`` is not the filter's model object: after
@@ -406,9 +404,9 @@ class CBFFilter:
 
     def _rows(self, data: mujoco.MjData) -> list[BarrierRow]:
         if self._packed is not None:
-            return barrier_rows(self._packed, self.dynamics.evaluate(data), self.tau_d)  # type: ignore[attr-defined]
+            return barrier_rows(self._packed, self.dynamics.evaluate(data), self._tau_d)  # type: ignore[attr-defined]
         sol = self.dynamics.solve(data, self.box.pinned(data))
-        L, a, h, V = self.clearance.rows(data, sol, self.tau_d)
+        L, a, h, V = self.clearance.rows(data, sol, self._tau_d)
         return [
             BarrierRow(L=L[i], a=float(a[i]), h=float(h[i]), V=float(V[i])) for i in range(V.size)
         ]
@@ -427,7 +425,7 @@ class CBFFilter:
             rows = self._rows(data)
             return np.array([r.h for r in rows]), np.array([r.V for r in rows])
         h, V = np.zeros(self.clearance.size), np.zeros(self.clearance.size)
-        self.clearance.headways(data, self.tau_d, h, V, True)
+        self.clearance.headways(data, self._tau_d, h, V, True)
         return h, V
 
     def build_qp(
@@ -485,8 +483,8 @@ class CBFFilter:
         if not self.box.bounded:
             return None, None
         if not self.box.moves:
-            assert self.bounds is not None
-            return self.bounds
+            assert self._bounds is not None
+            return self._bounds
         return self.box.at(data)
 
     def filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
@@ -494,8 +492,12 @@ class CBFFilter:
         of this filter's model. One call at a time: a call while another thread is inside
         raises ``ConcurrentUseError`` (``mjcbf.safety.guard``)."""
         self._check(data)
-        with self._busy:
+        busy = self._busy
+        busy.acquire()  # the hot path: ``with self._busy`` written out
+        try:
             result = self._filter(data, u_nominal)
+        finally:
+            busy.release()
         if data.nefc:  # constraint forces act: reported in a field of their own
             force = float(np.max(np.abs(data.qfrc_constraint)))
             return result._replace(constraint_force=force)
@@ -578,7 +580,7 @@ class CBFFilter:
         )
 
     def _static_box(self) -> tuple[Array | None, Array | None]:
-        return self.bounds if self.bounds is not None else (None, None)
+        return self._bounds if self._bounds is not None else (None, None)
 
     def _nominal_passes(
         self, data: mujoco.MjData, u_hat: Array, lo: Array | None, hi: Array | None
@@ -621,10 +623,10 @@ class CBFFilter:
     def _filter_one_row(self, data: mujoco.MjData, u_hat: Array, gain: float) -> FilterResult:
         """The hot path: MuJoCo queries, then one compiled kernel for the row and projection."""
         dyn = cast(PointDynamics, self.dynamics)  # the compiled paths: a point (constructor)
-        p = dyn.prepare(data)
+        p, qpos, qvel = dyn.prepare(data)
         u = np.empty(self.nu)
         code, slack, correction, h, V = kernels.filter_one_row(
-            p, dyn.jacs, data.qpos, data.qvel, dyn.sol, *self._compiled, self.tau_d, gain, u_hat,
+            p, dyn.jacs, qpos, qvel, dyn.sol, *self._compiled, self._tau_d, gain, u_hat,
             self._box, u,
         )  # fmt: skip
         if code == 2:
@@ -633,8 +635,8 @@ class CBFFilter:
             return self._unusable_state(u_hat)  # MuJoCo's next step would reset this state
         if not (math.isfinite(correction) and math.isfinite(h)):  # a non-finite state
             return self._unusable_state(u_hat)
-        # already inside: the guarantee is already lost; a ctrl MuJoCo would zero is no answer
-        feasible = code == 0 and V >= 0.0 and _applicable(u)
+        # already inside: the guarantee is already lost (code 1: a ctrl MuJoCo would zero)
+        feasible = code == 0 and V >= 0.0
         return _kernel_result(
             u, h, V, correction, feasible, slack, self._one_row_solver, self._only_name
         )
@@ -643,10 +645,10 @@ class CBFFilter:
         """Several obstacles: the rows and their QP in one compiled kernel (the dual active-set
         method, ``mjcbf.safety.activeset``); DAQP's best effort when the rows cannot all hold."""
         dyn = cast(PointDynamics, self.dynamics)
-        p = dyn.prepare(data)
+        p, qpos, qvel = dyn.prepare(data)
         u = np.empty(self.nu)
         code, slack, correction, h_min, V_min, nearest = kernels.filter_rows(
-            p, dyn.jacs, data.qpos, data.qvel, dyn.sol, u_hat, u, *self._rows_args
+            p, dyn.jacs, qpos, qvel, dyn.sol, u_hat, u, *self._rows_args
         )
         if code == 2:
             raise InvalidActionError(_bad_nominal(self.nu, u_hat))
@@ -657,7 +659,7 @@ class CBFFilter:
         if code == kernels.ROWS_UNSOLVED:  # DAQP: exact, or its relaxed best effort
             box = self._box  # the kernel's box (NaN: unbounded)
             lo, hi = (None, None) if np.isnan(box[0, 0]) else (box[0].copy(), box[1].copy())
-            L, b = self._rows_args[:2]
+            L, b = kernels.rows_parts(self._rows_args[0], self.nu)[:2]
             qp = QP(u_nominal=u_hat, L=L.copy(), b=b.copy(), lo=lo, hi=hi)
             result = _result(u_hat, self._qp_solver.solve(qp), h_min, V_min)
             return result._replace(nearest=name)
@@ -669,7 +671,7 @@ class CBFFilter:
     @staticmethod
     def _clip(u: Array, lo: Array | None, hi: Array | None) -> Array:
         """u clipped to the box (u itself when unbounded)."""
-        return u if lo is None or hi is None else np.clip(u, lo, hi)
+        return u if lo is None or hi is None else kernels.clipped(u, lo, hi)
 
     def _solve(self, qp: QP) -> Solution:
         """Solve with the primary rows (one per obstacle) first; add the others only when the
@@ -693,6 +695,16 @@ class CBFFilter:
         if _nominal_is_safe(qp):
             return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
         return solver.solve(qp)
+
+
+def _read_only(bounds: tuple[Array, Array] | None) -> tuple[Array, Array] | None:
+    """Copies of the bounds that cannot be written (the caller's arrays stay as they are)."""
+    if bounds is None:
+        return None
+    lo, hi = np.array(bounds[0], dtype=np.float64), np.array(bounds[1], dtype=np.float64)
+    lo.setflags(write=False)
+    hi.setflags(write=False)
+    return lo, hi
 
 
 def _applicable(u: Array) -> bool:
@@ -741,18 +753,9 @@ def _kernel_result(
     """The result of a compiled path (one row, or several rows with their QP): active when u
     moved, status from feasible."""
     active = correction > 0.0
-    return FilterResult(
-        u=u,
-        active=active,
-        h=h,
-        V=V,
-        correction=correction,
-        feasible=feasible,
-        status=("filtered" if active else "nominal") if feasible else "infeasible",
-        slack=slack,
-        solver=solver,
-        nearest=nearest,
-    )
+    status = ("filtered" if active else "nominal") if feasible else "infeasible"
+    # positional, in the fields' order: half the time of keywords, on the hot path
+    return FilterResult(u, active, h, V, correction, feasible, status, slack, solver, nearest)
 
 
 def _nominal_is_safe(qp: QP) -> bool:

@@ -10,18 +10,24 @@ rollout, the solver's workspace) and the state of its last answer. So:
 - one call at a time: a call that starts while another thread is inside the same filter raises
   ``ConcurrentUseError`` instead of sharing the scratch (which gave wrong answers and crashes).
   Calls from different threads one after the other are fine. Give each thread its own filter
-  (the vector wrappers build one per sub-env).
+  (the vector wrappers build one per sub-env);
+- what it is built from stays as built: assigning ``tau_d``, ``alpha``, ``bounds`` or
+  ``obstacles`` raises ``FrozenAttributeError`` (``Frozen``), since its conditions, kernels and
+  scratch keep what they were built with and would silently disagree with the new value.
 """
 
 from __future__ import annotations
 
 import threading
+from typing import Generic, TypeVar, cast, overload
 
 import mujoco
 import numpy as np
 
-from mjcbf.errors import ConcurrentUseError, InvalidParameterError
+from mjcbf.errors import ConcurrentUseError, FrozenAttributeError, InvalidParameterError
 from mjcbf.validate import require
+
+T = TypeVar("T")
 
 _SIZES = ("nq", "nv", "nu", "na", "nbody", "njnt", "ngeom", "nsite", "nmocap", "neq", "nsensor")
 _OPTIONS = ("timestep", "integrator", "disableflags", "enableflags", "density", "viscosity")
@@ -115,18 +121,21 @@ class ModelCheck:
 
 
 class OneCallAtATime:
-    """A non-blocking lock, used as ``with busy:``: entering raises ``ConcurrentUseError`` while
-    another thread is inside; pickles and deep-copies as a fresh, free lock."""
+    """A non-blocking lock, used as ``with busy:`` or, on the hot path, as ``busy.acquire()``
+    then ``busy.release()`` in a ``try``/``finally`` (no Python-level ``__exit__``): entering
+    raises ``ConcurrentUseError`` while another thread is inside; pickles and deep-copies as a
+    fresh, free lock."""
 
-    __slots__ = ("_lock",)
+    __slots__ = ("_lock", "release")
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
+        self.release = self._lock.release  # the lock's own: one C call
 
     def __reduce__(self) -> tuple[type[OneCallAtATime], tuple[()]]:
         return (OneCallAtATime, ())
 
-    def __enter__(self) -> None:
+    def acquire(self) -> None:
         if not self._lock.acquire(blocking=False):
             raise ConcurrentUseError(
                 "this CBFFilter is in use by another thread: a filter keeps scratch data and "
@@ -134,5 +143,32 @@ class OneCallAtATime:
                 "worker, each env) a filter of its own"
             )
 
+    def __enter__(self) -> None:
+        self.acquire()
+
     def __exit__(self, *exc: object) -> None:
-        self._lock.release()
+        self.release()
+
+
+class Frozen(Generic[T]):
+    """A read-only attribute fixed at construction, stored under ``_<name>``: reading gives it,
+    assigning raises ``FrozenAttributeError`` with ``advice`` (what to do instead)."""
+
+    def __init__(self, doc: str, advice: str) -> None:
+        self.__doc__, self.advice = doc, advice
+        self.name = self.private = ""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name, self.private = f"{owner.__name__}.{name}", f"_{name}"
+
+    @overload
+    def __get__(self, obj: None, owner: type | None = None) -> Frozen[T]: ...
+    @overload
+    def __get__(self, obj: object, owner: type | None = None) -> T: ...
+    def __get__(self, obj: object, owner: type | None = None) -> T | Frozen[T]:
+        if obj is None:
+            return self
+        return cast(T, getattr(obj, self.private))
+
+    def __set__(self, obj: object, value: object) -> None:
+        raise FrozenAttributeError(f"{self.name} is fixed at construction: {self.advice}")

@@ -233,7 +233,8 @@ def filter_one_row(
 ):
     """The paper's filter in one call: the row (Eqs. 8-13) with α(h̃) = γ h̃, then the exact
     projection (Eqs. 14-15) into ``u``, inside ``box`` (shape (2, nu): lo, hi) unless its first
-    entry is NaN. Returns (code, slack, ‖u − û‖, h̃, V): code 0 feasible, 1 infeasible, 2 û not
+    entry is NaN. Returns (code, slack, ‖u − û‖, h̃, V): code 0 feasible (u within
+    ±``MAX_VALUE``: a ctrl MuJoCo applies), 1 infeasible or u beyond that, 2 û not
     a ctrl MuJoCo applies (NaN, or beyond ±``MAX_VALUE``), 3 a state MuJoCo would reset (qpos or
     qvel NaN or beyond ±``MAX_VALUE``); nothing computed for 2 and 3."""
     nu = u_hat.shape[0]
@@ -254,18 +255,20 @@ def filter_one_row(
     correction = 0.0
     for i in range(nu):
         correction += (u[i] - u_hat[i]) ** 2
-    return (0 if feasible else 1), slack, math.sqrt(correction), h[0], V[0]
+    code = 0 if feasible and within(u, MAX_VALUE) else 1
+    return code, slack, math.sqrt(correction), h[0], V[0]
 
 
 @njit(cache=True, nogil=True)
 def filter_rows(
-    p, jacs, qpos, qvel, sol, u_hat, u, L, b, h, V, kinds, geoms, dims, sizes, tau_d, gamma, box
+    p, jacs, qpos, qvel, sol, u_hat, u, rows, kinds, geoms, dims, sizes, tau_d, gamma, box
 ):
     """Several obstacles in one call: every row (Eqs. 8-13, α(h̃) = γ h̃) into L, b, h, V (see
-    :func:`cbf_rows`), then the QP (Eq. 15) inside ``box`` (shape (2, nu): lo, hi; ±inf where
-    unbounded) by the dual active-set method (``mjcbf.safety.activeset``) into
-    ``u``. The arguments from ``L`` on are the same at every call (the caller keeps them as one
-    tuple). Returns (code, slack, ‖u − û‖, min h̃, min V, index of the least V): code
+    :func:`cbf_rows`), which are the parts of ``rows`` (:func:`rows_parts`: one argument, not
+    four, for a cheaper call), then the QP (Eq. 15) inside ``box`` (shape (2, nu): lo, hi; ±inf
+    where unbounded) by the dual active-set method (``mjcbf.safety.activeset``) into
+    ``u``. The arguments from ``rows`` on are the same at every call (the caller keeps them as
+    one tuple). Returns (code, slack, ‖u − û‖, min h̃, min V, index of the least V): code
     ROWS_SOLVED (u is the answer; slack = max(0, max_r b_r − L_r u) ≤ ``FEASIBILITY_TOL``),
     ROWS_UNAPPLICABLE (the answer, beyond ±``MAX_VALUE``: MuJoCo would zero it), ROWS_UNSOLVED
     (the rows cannot all hold, round-off stopped the method, or its answer misses a row by
@@ -276,6 +279,7 @@ def filter_rows(
         return 2, 0.0, 0.0, 0.0, 0.0, 0
     if not (within(qpos, MAX_VALUE) and within(qvel, MAX_VALUE)):
         return 3, 0.0, 0.0, 0.0, 0.0, 0
+    L, b, h, V = rows_parts(rows, u_hat.shape[0])
     cbf_rows(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, L, b, h, V)
     if not (within(L, _LARGEST) and within(b, _LARGEST) and within(h, _LARGEST)):
         return 3, 0.0, 0.0, 0.0, 0.0, 0
@@ -292,6 +296,19 @@ def filter_rows(
     if not within(u, MAX_VALUE):  # an answer MuJoCo would zero: no answer
         return ROWS_UNAPPLICABLE, slack, math.sqrt(correction), h.min(), V[nearest], nearest
     return ROWS_SOLVED, slack, math.sqrt(correction), h.min(), V[nearest], nearest
+
+
+@njit(cache=True, nogil=True)
+def rows_parts(rows, nu):
+    """(L (m, nu), b (m,), h̃ (m,), V (m,)): views of the flat buffer ``rows`` of m (nu + 3)
+    entries, each part contiguous."""
+    m = rows.shape[0] // (nu + 3)
+    return (
+        rows[: m * nu].reshape((m, nu)),
+        rows[m * nu : m * (nu + 1)],
+        rows[m * (nu + 1) : m * (nu + 2)],
+        rows[m * (nu + 2) :],
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -362,6 +379,29 @@ def min_distance(p, kinds, geoms, dims, sizes):
                 return V
             best = V
     return best
+
+
+@njit(cache=True, nogil=True)
+def finite(values):
+    """Every entry of ``values`` is finite: ``np.isfinite(values).all()``, at a quarter of its
+    cost for a few entries."""
+    return within(values, _LARGEST)
+
+
+@njit(cache=True, nogil=True)
+def clipped(x, lo, hi):
+    """``np.clip(x, lo, hi)`` for 1-D arrays, with NumPy's semantics to the bit (a NaN x stays
+    NaN, a tie gives the bound: max(−0.0, 0.0) is 0.0), in a new array: the same answer at a
+    fifth of the call's cost on the hot path."""
+    out = np.empty(x.shape[0])
+    for i in range(x.shape[0]):
+        v = x[i]  # NumPy's _NPY_MAX, then _NPY_MIN: a NaN propagates, else (a > b ? a : b)
+        if v == v:
+            v = v if v > lo[i] else lo[i]
+        if v == v:
+            v = v if v < hi[i] else hi[i]
+        out[i] = v
+    return out
 
 
 @njit(cache=True, nogil=True)

@@ -12,6 +12,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from mjcbf.errors import InvalidActionError, InvalidTypeError, UnsupportedModelError
+from mjcbf.safety import kernels
 from mjcbf.safety.barriers import Obstacle
 from mjcbf.safety.bounds import Bounds, action_bounds
 from mjcbf.safety.filter import (
@@ -206,7 +207,7 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstr
         shape = self._shape
         if arr.shape != shape:
             raise InvalidActionError(f"action must have shape {shape}, got shape {arr.shape}")
-        if not np.isfinite(arr).all():
+        if not kernels.finite(arr):
             raise InvalidActionError(f"action must be finite (no NaN or inf), got {arr.tolist()}")
         return arr
 
@@ -222,7 +223,8 @@ class SafeActionWrapper(gym.ActionWrapper[Any, Any, Any], gym.utils.RecordConstr
     def _filter_checked(self, nominal: Array) -> Array:
         """``filter_action`` of an action already checked (``check_action``)."""
         mujoco.mj_forward(self.model, self.data)
-        self.last_result = self.cbf.filter(self.data, np.clip(nominal, self._low, self._high))
+        clipped = kernels.clipped(nominal, self._low, self._high)  # np.clip's answer, faster
+        self.last_result = self.cbf.filter(self.data, clipped)
         return self.last_result.u
 
     def start_step(self) -> None:

@@ -1,0 +1,48 @@
+"""``DataViews``: numpy views of an ``MjData``'s fields, made once per data object and reused.
+
+MuJoCo's Python bindings make a new numpy array at every access of an ``MjData`` field (about
+0.15 µs each). The filter's compiled paths read five of them per call, about a tenth of the call,
+so their owners keep the views instead. A view stays valid for the life of its data: MuJoCo never
+moves an ``MjData``'s arrays (``mj_resetData``, ``mj_setState`` and ``mj_step`` write into them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import mujoco
+
+# data objects kept at once: the env's data and the filter's scratch data, with room to spare
+_CACHED = 4
+
+
+class DataViews:
+    """The views ``make(data)`` of the last few ``MjData`` objects met, by identity; the last
+    one met is checked first (one ``is``).
+
+    Each cached data is held by a strong reference, so that its ``id`` cannot be reused while it
+    is cached. Pickles and copies empty (a copy's data objects are other objects)."""
+
+    __slots__ = ("_cache", "_data", "_views")
+
+    def __init__(self) -> None:
+        self._data: mujoco.MjData | None = None  # the last data met, and its views
+        self._views: Any = None
+        self._cache: dict[int, tuple[mujoco.MjData, Any]] = {}
+
+    def __call__(self, data: mujoco.MjData, make: Callable[[mujoco.MjData], Any]) -> Any:
+        """``make(data)``, made at the first call for this data object and kept."""
+        if data is self._data:
+            return self._views
+        entry = self._cache.get(id(data))
+        if entry is None or entry[0] is not data:
+            if len(self._cache) >= _CACHED:
+                self._cache.clear()
+            entry = (data, make(data))
+            self._cache[id(data)] = entry
+        self._data, self._views = entry
+        return self._views
+
+    def __reduce__(self) -> tuple[type[DataViews], tuple[()]]:
+        return (DataViews, ())

@@ -1,0 +1,134 @@
+"""Issue 13: the hot path's shortcuts (kept views of MjData, the compiled clip and finiteness
+check) give exactly the answers of what they replace."""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import pickle
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+
+from mjcbf import SafeActionWrapper, Sphere
+from mjcbf.envs.model import ArmParameters, build_model
+from mjcbf.envs.two_link_arm import TwoLinkArmEnv
+from mjcbf.errors import InvalidActionError
+from mjcbf.safety import CBFFilter, kernels
+from mjcbf.safety.views import DataViews
+
+MODEL = build_model(ArmParameters(gear=40.0))
+ONE = [Sphere((0.0, -2.0), 0.2)]
+EIGHT = [Sphere((0.3 * k - 1.0, -2.0 + 0.1 * k), 0.2) for k in range(8)]
+U = np.array([-1.0, 0.7])
+
+_SPECIAL = [-np.inf, -2.0, -1.0, -0.0, 0.0, 0.5, 1.0, np.inf, np.nan]
+
+
+def test_clipped_is_np_clip_to_the_bit() -> None:
+    """Every combination of special values (signed zeros, infinities, NaN in x and in either
+    bound), then random vectors: the same bytes as np.clip."""
+    for xs, los, his in itertools.product(_SPECIAL, repeat=3):
+        args = (np.array([xs]), np.array([los]), np.array([his]))
+        with np.errstate(invalid="ignore"):
+            expected = np.clip(*args)
+        assert kernels.clipped(*args).tobytes() == expected.tobytes(), (xs, los, his)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        x, lo = rng.normal(size=5), -rng.uniform(0.0, 1.0, 5)
+        assert kernels.clipped(x, lo, -lo).tobytes() == np.clip(x, lo, -lo).tobytes()
+
+
+def test_finite_is_np_isfinite_all() -> None:
+    for values in itertools.product(_SPECIAL, repeat=2):
+        arr = np.array(values)
+        assert kernels.finite(arr) == bool(np.isfinite(arr).all()), values
+    assert kernels.finite(np.zeros((2, 3)))
+    assert not kernels.finite(np.array([[0.0, 1e308], [np.nan, 0.0]]))
+
+
+def _state(q: tuple[float, float], qd: tuple[float, float]) -> mujoco.MjData:
+    data = mujoco.MjData(MODEL)
+    data.qpos[:], data.qvel[:] = q, qd
+    mujoco.mj_forward(MODEL, data)
+    return data
+
+
+def _states(n: int) -> list[mujoco.MjData]:
+    rng = np.random.default_rng(1)
+    return [
+        _state((-np.pi / 2 - 0.35 + rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2)), (1.0, -0.3))
+        for _ in range(n)
+    ]
+
+
+def _fresh(obstacles: list[Sphere], data: mujoco.MjData) -> np.ndarray:
+    """The answer of a filter that never met another data object."""
+    return CBFFilter(MODEL, obstacles, discretization="continuous").filter(data, U).u
+
+
+@pytest.mark.parametrize("obstacles", [ONE, EIGHT], ids=["one row", "eight rows"])
+def test_a_filter_reads_each_data_it_is_given(obstacles: list[Sphere]) -> None:
+    """One filter over more data objects than DataViews keeps, twice round, one of them changed
+    in place in between: every answer is that of a fresh filter on that data."""
+    cbf = CBFFilter(MODEL, obstacles, discretization="continuous")
+    datas = _states(7)
+    expected = [_fresh(obstacles, d) for d in datas]
+    assert len({e.tobytes() for e in expected}) == len(datas)  # the states differ in the answer
+    for _ in range(2):
+        for data, u in zip(datas, expected, strict=True):
+            assert cbf.filter(data, U).u.tobytes() == u.tobytes()
+    moved = datas[0]
+    moved.qpos[:] = (-np.pi / 2 - 0.2, 0.1)
+    mujoco.mj_forward(MODEL, moved)
+    assert cbf.filter(moved, U).u.tobytes() == _fresh(obstacles, moved).tobytes()
+
+
+@pytest.mark.parametrize("how", ["deepcopy", "pickle"])
+def test_a_copied_filter_reads_the_copied_data(how: str) -> None:
+    """A filter and its data copied together: the copy answers for the copy's state, after the
+    copy's data is moved, and the original still answers for its own."""
+    cbf = CBFFilter(MODEL, ONE, discretization="continuous")
+    data = _states(1)[0]
+    before = cbf.filter(data, U).u.copy()  # the views of `data` are kept now
+    pair = (cbf, data)
+    cbf2, data2 = copy.deepcopy(pair) if how == "deepcopy" else pickle.loads(pickle.dumps(pair))
+    data2.qpos[:] = (-np.pi / 2 - 0.1, 0.3)
+    mujoco.mj_forward(data2.model, data2)
+    assert cbf2.filter(data2, U).u.tobytes() == _fresh(ONE, data2).tobytes()
+    assert cbf.filter(data, U).u.tobytes() == before.tobytes()
+
+
+def test_data_views_keep_the_last_few_and_follow_each() -> None:
+    views = DataViews()
+    made: list[int] = []
+
+    def make(data: mujoco.MjData) -> tuple[np.ndarray]:
+        made.append(id(data))
+        return (data.qpos,)
+
+    datas = [mujoco.MjData(MODEL) for _ in range(6)]
+    for data in datas[:3]:
+        assert views(data, make)[0] is views(data, make)[0]  # made once, then kept
+    assert len(made) == 3
+    for data in datas:  # more than it keeps: the oldest are made again, each its own
+        qpos = views(data, make)[0]
+        data.qpos[0] = 0.25
+        assert qpos[0] == 0.25 and np.shares_memory(qpos, data.qpos)
+    assert len(copy.deepcopy(views)._cache) == 0
+    assert len(pickle.loads(pickle.dumps(views))._cache) == 0
+
+
+def test_the_wrapper_still_refuses_a_non_finite_action() -> None:
+    env = SafeActionWrapper(TwoLinkArmEnv(), ONE)
+    env.reset(seed=0)
+    for bad in ([np.nan, 0.0], [0.0, np.inf], [-np.inf, 1.0]):
+        with pytest.raises(InvalidActionError, match="finite"):
+            env.step(np.array(bad))
+    info = env.step(np.array([1e308, -1e308]))[4]  # finite: clipped to the action space
+    applied, space = info["cbf"]["action"], env.action_space
+    assert isinstance(space, gym.spaces.Box)
+    assert np.all(applied >= space.low) and np.all(applied <= space.high)
+    assert info["cbf"]["nominal_action"].tolist() == [1e308, -1e308]
