@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import pickle
 import subprocess
 import sys
 import textwrap
@@ -164,14 +165,17 @@ def test_alpha_and_the_bounds_of_a_filter_cannot_be_reassigned_or_written() -> N
     with pytest.raises(FrozenAttributeError, match="ctrl_bounds="):
         cbf.bounds = None
     assert cbf.alpha is alpha and cbf.alpha(0.5) == 1.0
-    assert cbf.bounds is not None
-    for side in cbf.bounds:
-        with pytest.raises(ValueError, match="read-only"):
-            side[0] = 10.0
-    assert cbf.bounds[0].tolist() == [-0.5, -0.5] and cbf.bounds[1].tolist() == [0.5, 0.5]
-    lo[0] = -0.25  # the caller's array: still its own, and writable
-    assert cbf.bounds[0][0] == -0.5
-    assert "Eq. 8" in (type(cbf).tau_d.__doc__ or "")
+    with pytest.raises(FrozenAttributeError, match="time_headway="):
+        del cbf.tau_d
+    # read-only in the filter and in its copies (pickling does not keep NumPy's flag)
+    for each in (cbf, copy.deepcopy(cbf), pickle.loads(pickle.dumps(cbf))):
+        assert each.bounds is not None
+        for side in each.bounds:
+            with pytest.raises(ValueError, match="read-only"):
+                side[0] = 10.0
+        assert each.bounds[0].tolist() == [-0.5, -0.5] and each.bounds[1].tolist() == [0.5, 0.5]
+    lo[0] = -0.25  # the caller's array: still its own, and the filter keeps its copy
+    assert cbf.bounds is not None and cbf.bounds[0][0] == -0.5
 
 
 def test_unbounded_or_wider_bounds_on_a_ctrl_limited_model_are_refused() -> None:

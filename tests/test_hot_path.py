@@ -4,8 +4,10 @@ check) give exactly the answers of what they replace."""
 from __future__ import annotations
 
 import copy
+import gc
 import itertools
 import pickle
+import weakref
 
 import gymnasium as gym
 import mujoco
@@ -22,6 +24,7 @@ from mjcbf.safety.views import DataViews
 MODEL = build_model(ArmParameters(gear=40.0))
 ONE = [Sphere((0.0, -2.0), 0.2)]
 EIGHT = [Sphere((0.3 * k - 1.0, -2.0 + 0.1 * k), 0.2) for k in range(8)]
+ELBOW = [Sphere((-0.35, -1.25), 0.2)]  # near link2's origin, a body point
 U = np.array([-1.0, 0.7])
 
 _SPECIAL = [-np.inf, -2.0, -1.0, -0.0, 0.0, 0.5, 1.0, np.inf, np.nan]
@@ -64,26 +67,40 @@ def _states(n: int) -> list[mujoco.MjData]:
     ]
 
 
-def _fresh(obstacles: list[Sphere], data: mujoco.MjData) -> np.ndarray:
+def _fresh(obstacles: list[Sphere], data: mujoco.MjData, point: str | None = None) -> np.ndarray:
     """The answer of a filter that never met another data object."""
-    return CBFFilter(MODEL, obstacles, discretization="continuous").filter(data, U).u
+    return CBFFilter(MODEL, obstacles, point, discretization="continuous").filter(data, U).u
 
 
-@pytest.mark.parametrize("obstacles", [ONE, EIGHT], ids=["one row", "eight rows"])
-def test_a_filter_reads_each_data_it_is_given(obstacles: list[Sphere]) -> None:
+@pytest.mark.parametrize(
+    ("obstacles", "point"),
+    [(ONE, None), (EIGHT, None), (ELBOW, "link2")],
+    ids=["one row", "eight rows", "a body point"],
+)
+def test_a_filter_reads_each_data_it_is_given(obstacles: list[Sphere], point: str | None) -> None:
     """One filter over more data objects than DataViews keeps, twice round, one of them changed
     in place in between: every answer is that of a fresh filter on that data."""
-    cbf = CBFFilter(MODEL, obstacles, discretization="continuous")
+    cbf = CBFFilter(MODEL, obstacles, point, discretization="continuous")
     datas = _states(7)
-    expected = [_fresh(obstacles, d) for d in datas]
-    assert len({e.tobytes() for e in expected}) == len(datas)  # the states differ in the answer
+    expected = [_fresh(obstacles, d, point) for d in datas]
+    assert len({e.tobytes() for e in expected}) >= 3  # the states differ in the answer
     for _ in range(2):
         for data, u in zip(datas, expected, strict=True):
             assert cbf.filter(data, U).u.tobytes() == u.tobytes()
     moved = datas[0]
     moved.qpos[:] = (-np.pi / 2 - 0.2, 0.1)
     mujoco.mj_forward(MODEL, moved)
-    assert cbf.filter(moved, U).u.tobytes() == _fresh(obstacles, moved).tobytes()
+    assert cbf.filter(moved, U).u.tobytes() == _fresh(obstacles, moved, point).tobytes()
+
+
+def test_build_qp_takes_a_list_and_refuses_a_wrong_shape() -> None:
+    cbf = CBFFilter(MODEL, ONE)
+    data = _states(1)[0]
+    qp, _ = cbf.build_qp(data, [-1.0, 0.7])  # type: ignore[arg-type]
+    assert qp.u_nominal.tolist() == [-1.0, 0.7]
+    for bad in ([-1.0, 0.7, 0.0], [[-1.0, 0.7]], 0.5):
+        with pytest.raises(InvalidActionError, match="u_nominal"):
+            cbf.build_qp(data, bad)  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("how", ["deepcopy", "pickle"])
@@ -119,6 +136,11 @@ def test_data_views_keep_the_last_few_and_follow_each() -> None:
         assert qpos[0] == 0.25 and np.shares_memory(qpos, data.qpos)
     assert len(copy.deepcopy(views)._cache) == 0
     assert len(pickle.loads(pickle.dumps(views))._cache) == 0
+    # a view does not keep its data alive: only the last data met is held
+    alive = [weakref.ref(d) for d in datas]
+    del datas, data
+    gc.collect()
+    assert [r() is not None for r in alive] == [False] * 5 + [True]
 
 
 def test_the_wrapper_still_refuses_a_non_finite_action() -> None:

@@ -161,6 +161,17 @@ class LinearAlpha:
         return self.gain * h
 
 
+def _read_only_views(bounds: tuple[Array, Array] | None) -> tuple[Array, Array] | None:
+    """Views of the bounds that cannot be written (``CBFFilter.bounds``; made at each read, so
+    that they stay read-only after pickling, which does not keep NumPy's flag)."""
+    if bounds is None:
+        return None
+    lo, hi = bounds[0].view(), bounds[1].view()
+    lo.setflags(write=False)
+    hi.setflags(write=False)
+    return lo, hi
+
+
 class CBFFilter:
     """Minimally change a nominal ctrl so that a point of the robot stays out of every obstacle.
 
@@ -256,8 +267,8 @@ class CBFFilter:
             model, self.dynamics, self._obstacles, robot, self_collision, joint_limits
         )
         self.clearance = Clearance(model, barriers)
-        self._bounds = _read_only(resolve_ctrl_bounds(model, ctrl_bounds))
-        self.box = CtrlBox(model, self.dynamics.actuators, self.bounds)
+        self._bounds = _own_copy(resolve_ctrl_bounds(model, ctrl_bounds))
+        self.box = CtrlBox(model, self.dynamics.actuators, self._bounds)
         self.nu = model.nu
         self.discretization = discretization
         if shield == "on" and discretization != "sampled":
@@ -316,14 +327,16 @@ class CBFFilter:
         self._gain = gain if m == 1 else None
         self._several_rows = gain is not None and m > 1
         # the ctrl box of the compiled paths: NaN = unbounded
-        self._box = np.full((2, self.nu), np.nan) if self.bounds is None else np.array(self.bounds)
+        self._box = (
+            np.full((2, self.nu), np.nan) if self._bounds is None else np.array(self._bounds)
+        )
         # the several-rows kernel's fixed arguments: its outputs L, b, h̃, V in one buffer
         # (kernels.rows_parts; reused: no result refers to them), the obstacles, τ_d, γ, the box
         rows = np.empty(m * (self.nu + 3))
         unbounded = np.array([np.full(self.nu, -np.inf), np.full(self.nu, np.inf)])
-        rows_box = unbounded if self.bounds is None else self._box  # ±inf: made once, not per call
-        self._rows_args = (rows, *self._compiled, self.tau_d, gain or 0.0, rows_box)
-        self._one_row_solver = "closed_form" if self.bounds is None else "closed_form_box"
+        rows_box = unbounded if self._bounds is None else self._box  # ±inf: made once, not per call
+        self._rows_args = (rows, *self._compiled, self._tau_d, gain or 0.0, rows_box)
+        self._one_row_solver = "closed_form" if self._bounds is None else "closed_form_box"
         self._last_u: Array | None = None
         self._nearest = 0  # the barrier of least V at the last call
         self._only_name = self.clearance.names[0] if self.clearance.size else ""
@@ -338,25 +351,28 @@ class CBFFilter:
     # fixed at construction (mjcbf.safety.guard.Frozen): the conditions, the kernels and the
     # scratch keep what they were built with, so assigning raises FrozenAttributeError
     tau_d = Frozen[float](
-        "τ_d, the time headway of h̃ = V + τ_d V̇ (Eq. 8) [s].",
         "the sampled-data prediction and the compiled rows are built with it; build a new filter "
-        "with time_headway=",
+        "with time_headway="
     )
+    """τ_d, the time headway of h̃ = V + τ_d V̇ (Eq. 8) [s] (fixed: assigning raises)."""
     alpha = Frozen[Callable[[float], float]](
-        "α of the condition ḣ̃ ≥ −α(h̃) (Eq. 14), as a function of h̃ [m] [m/s].",
-        "the conditions and the compiled rows are built with it; build a new filter with alpha=",
+        "the conditions and the compiled rows are built with it; build a new filter with alpha="
     )
+    """α of the condition dh̃/dt ≥ −α(h̃) (Eq. 14), a function of h̃ [m] giving [m/s] (fixed:
+    assigning raises)."""
     bounds = Frozen[tuple[Array, Array] | None](
-        "The static ctrl bounds (lo, hi) [ctrl units] (read-only arrays), or None (unbounded).",
         "the ctrl box, the shield and the compiled paths are built with them; build a new filter "
         "with ctrl_bounds=",
+        expose=_read_only_views,
     )
+    """The static ctrl bounds (lo, hi) [ctrl units] as read-only views, or None (unbounded)
+    (fixed: assigning raises)."""
     obstacles = Frozen[tuple[Obstacle, ...]](
-        "The obstacles the filter was built for.",
         "its barriers, kernels and scratch are built from them; build a new filter, or give an "
         "obstacle that moves as a geom of the model, mjcbf.Geom(name), which the filter follows "
-        "at every call",
+        "at every call"
     )
+    """The obstacles the filter was built for (fixed: assigning raises)."""
 
     def adopt(self, data: mujoco.MjData) -> None:
         """Accept ``data`` although its ``model`` is not the filter's model object: after
@@ -442,7 +458,7 @@ class CBFFilter:
         See :meth:`_build_qp`; ``data`` must be of this filter's model."""
         self._check(data)
         with self._busy:
-            return self._build_qp(data, u_nominal, u_ref, headways, box=box)
+            return self._build_qp(data, self._nominal(u_nominal), u_ref, headways, box=box)
 
     def _build_qp(
         self,
@@ -503,10 +519,16 @@ class CBFFilter:
             return result._replace(constraint_force=force)
         return result
 
-    def _filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
-        u_hat = np.array(u_nominal, dtype=np.float64)  # a copy: results never alias the input
+    def _nominal(self, u_nominal: Array) -> Array:
+        """û as a float64 copy of shape (nu,) (results never alias the input), else
+        ``InvalidActionError``; its values are checked where they are used."""
+        u_hat = np.array(u_nominal, dtype=np.float64)
         if u_hat.shape != (self.nu,):
             raise InvalidActionError(_bad_nominal(self.nu, np.asarray(u_nominal)))
+        return u_hat
+
+    def _filter(self, data: mujoco.MjData, u_nominal: Array) -> FilterResult:
+        u_hat = self._nominal(u_nominal)
         if self._gain is not None:  # the paper's case: one row, α linear, solved exactly
             return self._filter_one_row(data, u_hat, self._gain)  # checks finiteness itself
         if self._several_rows:  # several rows, continuous, α linear: one kernel
@@ -697,14 +719,11 @@ class CBFFilter:
         return solver.solve(qp)
 
 
-def _read_only(bounds: tuple[Array, Array] | None) -> tuple[Array, Array] | None:
-    """Copies of the bounds that cannot be written (the caller's arrays stay as they are)."""
+def _own_copy(bounds: tuple[Array, Array] | None) -> tuple[Array, Array] | None:
+    """The filter's own copies of the bounds (a caller's array may be changed later)."""
     if bounds is None:
         return None
-    lo, hi = np.array(bounds[0], dtype=np.float64), np.array(bounds[1], dtype=np.float64)
-    lo.setflags(write=False)
-    hi.setflags(write=False)
-    return lo, hi
+    return np.array(bounds[0], dtype=np.float64), np.array(bounds[1], dtype=np.float64)
 
 
 def _applicable(u: Array) -> bool:

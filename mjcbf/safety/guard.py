@@ -19,6 +19,7 @@ rollout, the solver's workspace) and the state of its last answer. So:
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from typing import Generic, TypeVar, cast, overload
 
 import mujoco
@@ -151,11 +152,13 @@ class OneCallAtATime:
 
 
 class Frozen(Generic[T]):
-    """A read-only attribute fixed at construction, stored under ``_<name>``: reading gives it,
-    assigning raises ``FrozenAttributeError`` with ``advice`` (what to do instead)."""
+    """A read-only attribute fixed at construction, stored under ``_<name>``: reading gives it
+    (through ``expose``, if given: e.g. read-only views of arrays the owner keeps writable),
+    assigning or deleting raises ``FrozenAttributeError`` with ``advice`` (what to do instead).
+    Document the attribute with a string right after its assignment (an attribute docstring)."""
 
-    def __init__(self, doc: str, advice: str) -> None:
-        self.__doc__, self.advice = doc, advice
+    def __init__(self, advice: str, expose: Callable[[T], T] | None = None) -> None:
+        self.advice, self.expose = advice, expose
         self.name = self.private = ""
 
     def __set_name__(self, owner: type, name: str) -> None:
@@ -168,7 +171,11 @@ class Frozen(Generic[T]):
     def __get__(self, obj: object, owner: type | None = None) -> T | Frozen[T]:
         if obj is None:
             return self
-        return cast(T, getattr(obj, self.private))
+        value = cast(T, getattr(obj, self.private))
+        return value if self.expose is None else self.expose(value)
 
     def __set__(self, obj: object, value: object) -> None:
+        raise FrozenAttributeError(f"{self.name} is fixed at construction: {self.advice}")
+
+    def __delete__(self, obj: object) -> None:
         raise FrozenAttributeError(f"{self.name} is fixed at construction: {self.advice}")

@@ -392,7 +392,9 @@ def finite(values):
 def clipped(x, lo, hi):
     """``np.clip(x, lo, hi)`` for 1-D arrays, with NumPy's semantics to the bit (a NaN x stays
     NaN, a tie gives the bound: max(−0.0, 0.0) is 0.0), in a new array: the same answer at a
-    fifth of the call's cost on the hot path."""
+    fifth of the call's cost on the hot path. The three must have one shape (else ValueError)."""
+    if not (x.shape == lo.shape and x.shape == hi.shape):
+        raise ValueError("clipped: x, lo and hi must have one shape")
     out = np.empty(x.shape[0])
     for i in range(x.shape[0]):
         v = x[i]  # NumPy's _NPY_MAX, then _NPY_MIN: a NaN propagates, else (a > b ? a : b)

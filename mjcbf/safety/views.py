@@ -8,12 +8,14 @@ moves an ``MjData``'s arrays (``mj_resetData``, ``mj_setState`` and ``mj_step`` 
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable
 from typing import Any
 
 import mujoco
 
-# data objects kept at once: the env's data and the filter's scratch data, with room to spare
+# data objects whose views are kept at once: the env's data and the filter's scratch data, with
+# room to spare
 _CACHED = 4
 
 
@@ -21,27 +23,30 @@ class DataViews:
     """The views ``make(data)`` of the last few ``MjData`` objects met, by identity; the last
     one met is checked first (one ``is``).
 
-    Each cached data is held by a strong reference, so that its ``id`` cannot be reused while it
-    is cached. Pickles and copies empty (a copy's data objects are other objects)."""
+    A view does not keep its data alive (its base is MuJoCo's capsule, not the ``MjData``), so a
+    view is used only while its data is: the last data met is held by a strong reference, the
+    others by weak ones (a dead one's views are never used, and an ``id`` reused by a new object
+    is told apart). At most one ``MjData`` is kept alive by this cache. Pickles and copies empty
+    (a copy's data objects are other objects)."""
 
     __slots__ = ("_cache", "_data", "_views")
 
     def __init__(self) -> None:
         self._data: mujoco.MjData | None = None  # the last data met, and its views
         self._views: Any = None
-        self._cache: dict[int, tuple[mujoco.MjData, Any]] = {}
+        self._cache: dict[int, tuple[weakref.ref[mujoco.MjData], Any]] = {}
 
     def __call__(self, data: mujoco.MjData, make: Callable[[mujoco.MjData], Any]) -> Any:
         """``make(data)``, made at the first call for this data object and kept."""
         if data is self._data:
             return self._views
         entry = self._cache.get(id(data))
-        if entry is None or entry[0] is not data:
+        if entry is None or entry[0]() is not data:
             if len(self._cache) >= _CACHED:
                 self._cache.clear()
-            entry = (data, make(data))
+            entry = (weakref.ref(data), make(data))
             self._cache[id(data)] = entry
-        self._data, self._views = entry
+        self._data, self._views = data, entry[1]
         return self._views
 
     def __reduce__(self) -> tuple[type[DataViews], tuple[()]]:
