@@ -164,6 +164,8 @@ def test_alpha_and_the_bounds_of_a_filter_cannot_be_reassigned_or_written() -> N
         cbf.alpha = lambda h: 10.0 * h
     with pytest.raises(FrozenAttributeError, match="ctrl_bounds="):
         cbf.bounds = None
+    with pytest.raises(FrozenAttributeError, match="alpha="):
+        cbf.alpha.gain = 50.0  # type: ignore[attr-defined]
     assert cbf.alpha is alpha and cbf.alpha(0.5) == 1.0
     with pytest.raises(FrozenAttributeError, match="time_headway="):
         del cbf.tau_d

@@ -17,13 +17,15 @@ import pytest
 from mjcbf import SafeActionWrapper, Sphere
 from mjcbf.envs.model import ArmParameters, build_model
 from mjcbf.envs.two_link_arm import TwoLinkArmEnv
-from mjcbf.errors import InvalidActionError
+from mjcbf.errors import InvalidActionError, InvalidParameterError
 from mjcbf.safety import CBFFilter, kernels
 from mjcbf.safety.views import DataViews
 
 MODEL = build_model(ArmParameters(gear=40.0))
 ONE = [Sphere((0.0, -2.0), 0.2)]
-EIGHT = [Sphere((0.3 * k - 1.0, -2.0 + 0.1 * k), 0.2) for k in range(8)]
+# a ring of spheres along the tip's path (states outside all of them: feasible answers)
+_ANGLES = [-np.pi / 2 - 0.35 + 0.3 * (k - 3.5) for k in range(8)]
+EIGHT = [Sphere((1.9 * np.cos(a), 1.9 * np.sin(a)), 0.12) for a in _ANGLES]
 ELBOW = [Sphere((-0.35, -1.25), 0.2)]  # near link2's origin, a body point
 U = np.array([-1.0, 0.7])
 
@@ -84,6 +86,8 @@ def test_a_filter_reads_each_data_it_is_given(obstacles: list[Sphere], point: st
     datas = _states(7)
     expected = [_fresh(obstacles, d, point) for d in datas]
     assert len({e.tobytes() for e in expected}) >= 3  # the states differ in the answer
+    if obstacles is EIGHT:  # outside every sphere: the kernel's own answers, feasible
+        assert all(cbf.filter(d, U).feasible for d in datas)
     for _ in range(2):
         for data, u in zip(datas, expected, strict=True):
             assert cbf.filter(data, U).u.tobytes() == u.tobytes()
@@ -101,6 +105,17 @@ def test_build_qp_takes_a_list_and_refuses_a_wrong_shape() -> None:
     for bad in ([-1.0, 0.7, 0.0], [[-1.0, 0.7]], 0.5):
         with pytest.raises(InvalidActionError, match="u_nominal"):
             cbf.build_qp(data, bad)  # type: ignore[arg-type]
+    # a box as lists, and the QP's bounds are copies: writing into them changes no answer
+    before = cbf.filter(data, U).u.copy()
+    boxed, _ = cbf.build_qp(data, U, box=([-0.5, -0.5], [0.5, 0.5]))  # type: ignore[arg-type]
+    assert boxed.lo is not None and boxed.lo.tolist() == [-0.5, -0.5]
+    own, _ = cbf.build_qp(data, U)
+    assert own.hi is not None and own.lo is not None
+    own.hi[:], own.lo[:] = 100.0, -100.0
+    assert cbf.bounds is not None and cbf.bounds[1].tolist() == [1.0, 1.0]
+    assert cbf.filter(data, U).u.tobytes() == before.tobytes()
+    with pytest.raises(InvalidParameterError, match="box sides"):
+        cbf.build_qp(data, U, box=(np.zeros(3), np.zeros(3)))
 
 
 @pytest.mark.parametrize("how", ["deepcopy", "pickle"])
@@ -118,29 +133,46 @@ def test_a_copied_filter_reads_the_copied_data(how: str) -> None:
     assert cbf.filter(data, U).u.tobytes() == before.tobytes()
 
 
+def _qpos_view(data: mujoco.MjData) -> tuple[np.ndarray]:
+    return (data.qpos,)
+
+
 def test_data_views_keep_the_last_few_and_follow_each() -> None:
-    views = DataViews()
     made: list[int] = []
 
     def make(data: mujoco.MjData) -> tuple[np.ndarray]:
         made.append(id(data))
         return (data.qpos,)
 
+    views = DataViews(make)
     datas = [mujoco.MjData(MODEL) for _ in range(6)]
     for data in datas[:3]:
-        assert views(data, make)[0] is views(data, make)[0]  # made once, then kept
+        assert views(data)[0] is views(data)[0]  # made once, then kept
     assert len(made) == 3
     for data in datas:  # more than it keeps: the oldest are made again, each its own
-        qpos = views(data, make)[0]
+        qpos = views(data)[0]
         data.qpos[0] = 0.25
         assert qpos[0] == 0.25 and np.shares_memory(qpos, data.qpos)
-    assert len(copy.deepcopy(views)._cache) == 0
-    assert len(pickle.loads(pickle.dumps(views))._cache) == 0
+    kept = DataViews(_qpos_view)  # a make that pickles
+    kept(datas[0])
+    assert len(copy.deepcopy(kept)._cache) == 0
+    assert len(pickle.loads(pickle.dumps(kept))._cache) == 0
+    del kept
+    # an id met again for another data object (the first one died): its own views
+    other = mujoco.MjData(MODEL)
+    views._cache[id(other)] = (weakref.ref(datas[0]), make(datas[0]))
+    assert np.shares_memory(views(other)[0], other.qpos)
     # a view does not keep its data alive: only the last data met is held
     alive = [weakref.ref(d) for d in datas]
     del datas, data
     gc.collect()
-    assert [r() is not None for r in alive] == [False] * 5 + [True]
+    assert [r() is not None for r in alive] == [False] * 6
+
+
+def test_clipped_refuses_unequal_shapes() -> None:
+    for x, lo in ((np.zeros(3), np.zeros(2)), (np.zeros(2), np.zeros(3))):
+        with pytest.raises(ValueError, match="one shape"):
+            kernels.clipped(x, lo, lo)
 
 
 def test_the_wrapper_still_refuses_a_non_finite_action() -> None:

@@ -234,7 +234,7 @@ class PointDynamics(AffineDynamics):
         super().__init__(model)
         self.jacs = np.zeros((6, model.nv))  # rows: J, then J̇ (mj_jacDot)
         self._jacp, self._jacdot = self.jacs[:3], self.jacs[3:]
-        self._views = DataViews()  # what prepare reads of each data (_point_views)
+        self._views = DataViews(self._point_views)  # what prepare reads of each data
 
     def __setstate__(self, state: dict[str, object]) -> None:
         """After unpickling: the row buffers are views again (pickle copies them apart)."""
@@ -259,7 +259,7 @@ class PointDynamics(AffineDynamics):
         after ``mj_forward``. The filter's hot path: the calls are written out rather than
         through ``position``/``jacobian``."""
         m = self.model
-        p, qpos, qvel, smooth, actuator = self._views(data, self._point_views)
+        p, qpos, qvel, smooth, actuator = self._views(data)
         if self.kind == "site":
             mujoco.mj_jacSite(m, data, self._jacp, None, self.id)
         else:

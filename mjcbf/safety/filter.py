@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from mjcbf.errors import InvalidActionError, InvalidParameterError
+from mjcbf.errors import FrozenAttributeError, InvalidActionError, InvalidParameterError
 from mjcbf.safety import kernels
 from mjcbf.safety.barriers import (
     BarrierRow,
@@ -127,12 +127,33 @@ def _alpha_function(alpha: Alpha) -> Callable[[float], float]:
     return LinearAlpha(gain)
 
 
-class CheckedAlpha:
+class _FixedAlpha:
+    """α is fixed once built: the conditions and the compiled rows keep what they were built
+    with, so assigning to its parameters raises ``FrozenAttributeError``."""
+
+    __slots__ = ()
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise FrozenAttributeError(
+            f"{type(self).__name__}.{name} is fixed at construction: build a new filter with alpha="
+        )
+
+    def __delattr__(self, name: str) -> None:
+        self.__setattr__(name, None)
+
+
+class CheckedAlpha(_FixedAlpha):
     """A user's α, called as given; a value that is not a finite number raises an error naming
     α (so that no NaN ever reaches the QP)."""
 
+    __slots__ = ("fn",)
+    fn: Callable[[float], float]
+
     def __init__(self, fn: Callable[[float], float]) -> None:
-        self.fn = fn
+        object.__setattr__(self, "fn", fn)
+
+    def __reduce__(self) -> tuple[type[CheckedAlpha], tuple[Callable[[float], float]]]:
+        return (CheckedAlpha, (self.fn,))
 
     def __call__(self, h: float) -> float:
         if not math.isfinite(h):  # the state's own values are beyond float range, not α's fault
@@ -151,11 +172,17 @@ class CheckedAlpha:
         return value
 
 
-class LinearAlpha:
+class LinearAlpha(_FixedAlpha):
     """α(h̃) = γ h̃ [1/s] (a class, not a lambda, so that filters pickle)."""
 
+    __slots__ = ("gain",)
+    gain: float
+
     def __init__(self, gain: float) -> None:
-        self.gain = gain
+        object.__setattr__(self, "gain", gain)
+
+    def __reduce__(self) -> tuple[type[LinearAlpha], tuple[float]]:
+        return (LinearAlpha, (self.gain,))
 
     def __call__(self, h: float) -> float:
         return self.gain * h
@@ -267,7 +294,7 @@ class CBFFilter:
             model, self.dynamics, self._obstacles, robot, self_collision, joint_limits
         )
         self.clearance = Clearance(model, barriers)
-        self._bounds = _own_copy(resolve_ctrl_bounds(model, ctrl_bounds))
+        self._bounds = resolve_ctrl_bounds(model, ctrl_bounds)  # new arrays (validate.pair)
         self.box = CtrlBox(model, self.dynamics.actuators, self._bounds)
         self.nu = model.nu
         self.discretization = discretization
@@ -455,10 +482,27 @@ class CBFFilter:
     ) -> tuple[QP, tuple[Array, Array]]:
         """Eq. 15 at the current state, as values (nothing is solved); also (h̃, V) at the state.
 
-        See :meth:`_build_qp`; ``data`` must be of this filter's model."""
+        See :meth:`_build_qp`; ``data`` must be of this filter's model. The QP's bounds are
+        copies (writing into them changes nothing of the filter)."""
         self._check(data)
+        u_hat = self._nominal(u_nominal)
+        if box is not None:
+            box = (self._box_side(box[0]), self._box_side(box[1]))
         with self._busy:
-            return self._build_qp(data, self._nominal(u_nominal), u_ref, headways, box=box)
+            qp, headways = self._build_qp(data, u_hat, u_ref, headways, box=box)
+        lo, hi = (None, None) if qp.lo is None or qp.hi is None else (qp.lo.copy(), qp.hi.copy())
+        return qp._replace(lo=lo, hi=hi), headways
+
+    def _box_side(self, side: Array | None) -> Array | None:
+        """One side of a ``box=`` given to ``build_qp``: float64 of shape (nu,), or None."""
+        if side is None:
+            return None
+        arr = np.array(side, dtype=np.float64)
+        if arr.shape != (self.nu,):
+            raise InvalidParameterError(
+                f"box sides must have shape ({self.nu},), got shape {arr.shape}"
+            )
+        return arr
 
     def _build_qp(
         self,
@@ -717,13 +761,6 @@ class CBFFilter:
         if _nominal_is_safe(qp):
             return Solution(u=qp.u_nominal, feasible=True, slack=0.0, solver="nominal")
         return solver.solve(qp)
-
-
-def _own_copy(bounds: tuple[Array, Array] | None) -> tuple[Array, Array] | None:
-    """The filter's own copies of the bounds (a caller's array may be changed later)."""
-    if bounds is None:
-        return None
-    return np.array(bounds[0], dtype=np.float64), np.array(bounds[1], dtype=np.float64)
 
 
 def _applicable(u: Array) -> bool:

@@ -1,8 +1,9 @@
 """``DataViews``: numpy views of an ``MjData``'s fields, made once per data object and reused.
 
-MuJoCo's Python bindings make a new numpy array at every access of an ``MjData`` field (about
-0.15 µs each). The filter's compiled paths read five of them per call, about a tenth of the call,
-so their owners keep the views instead. A view stays valid for the life of its data: MuJoCo never
+Each access of an ``MjData`` field through MuJoCo's Python bindings costs about 0.06 µs (the
+bindings keep the field's array), and a row of it, such as ``site_xpos[i]``, is a new view each
+time. The filter's compiled paths read five such arrays per call; kept, they cost about 0.15 µs
+instead of 0.45 µs, some 4 % of the call. A view stays valid for the life of its data: MuJoCo never
 moves an ``MjData``'s arrays (``mj_resetData``, ``mj_setState`` and ``mj_step`` write into them).
 """
 
@@ -26,17 +27,18 @@ class DataViews:
     A view does not keep its data alive (its base is MuJoCo's capsule, not the ``MjData``), so a
     view is used only while its data is: the last data met is held by a strong reference, the
     others by weak ones (a dead one's views are never used, and an ``id`` reused by a new object
-    is told apart). At most one ``MjData`` is kept alive by this cache. Pickles and copies empty
-    (a copy's data objects are other objects)."""
+    is told apart). At most one ``MjData`` is kept alive by this cache. Pickles and copies with
+    ``make`` and nothing cached (a copy's data objects are other objects)."""
 
-    __slots__ = ("_cache", "_data", "_views")
+    __slots__ = ("_cache", "_data", "_views", "make")
 
-    def __init__(self) -> None:
+    def __init__(self, make: Callable[[mujoco.MjData], Any]) -> None:
+        self.make = make
         self._data: mujoco.MjData | None = None  # the last data met, and its views
         self._views: Any = None
         self._cache: dict[int, tuple[weakref.ref[mujoco.MjData], Any]] = {}
 
-    def __call__(self, data: mujoco.MjData, make: Callable[[mujoco.MjData], Any]) -> Any:
+    def __call__(self, data: mujoco.MjData) -> Any:
         """``make(data)``, made at the first call for this data object and kept."""
         if data is self._data:
             return self._views
@@ -44,10 +46,10 @@ class DataViews:
         if entry is None or entry[0]() is not data:
             if len(self._cache) >= _CACHED:
                 self._cache.clear()
-            entry = (weakref.ref(data), make(data))
+            entry = (weakref.ref(data), self.make(data))
             self._cache[id(data)] = entry
         self._data, self._views = data, entry[1]
         return self._views
 
-    def __reduce__(self) -> tuple[type[DataViews], tuple[()]]:
-        return (DataViews, ())
+    def __reduce__(self) -> tuple[type[DataViews], tuple[Callable[[mujoco.MjData], Any]]]:
+        return (DataViews, (self.make,))
