@@ -105,17 +105,35 @@ def test_build_qp_takes_a_list_and_refuses_a_wrong_shape() -> None:
     for bad in ([-1.0, 0.7, 0.0], [[-1.0, 0.7]], 0.5):
         with pytest.raises(InvalidActionError, match="u_nominal"):
             cbf.build_qp(data, bad)  # type: ignore[arg-type]
-    # a box as lists, and the QP's bounds are copies: writing into them changes no answer
-    before = cbf.filter(data, U).u.copy()
     boxed, _ = cbf.build_qp(data, U, box=([-0.5, -0.5], [0.5, 0.5]))  # type: ignore[arg-type]
     assert boxed.lo is not None and boxed.lo.tolist() == [-0.5, -0.5]
+    assert cbf.build_qp(data, U, box=(None, None))[0].lo is None
+    bad_boxes = [
+        ((np.zeros(3), np.zeros(3)), "shape"),
+        ((np.zeros(2), np.zeros(3)), "shape"),
+        ((np.zeros(2), None), "one side"),
+        ((np.ones(2), -np.ones(2)), "lo <= hi"),
+        ((np.full(2, np.nan), np.ones(2)), "NaN"),
+        ((np.zeros(2), np.ones(2), np.ones(2)), "3 items"),
+    ]
+    for bad_box, why in bad_boxes:
+        with pytest.raises(InvalidParameterError, match=why):
+            cbf.build_qp(data, U, box=bad_box)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("discretization", ["continuous", "sampled"])
+def test_writing_into_the_bounds_of_a_built_qp_changes_nothing(discretization: str) -> None:
+    """The QP's bounds are copies. Sampled, the filter's own path reads its static bounds (the
+    compiled continuous path keeps a copy of its own anyway)."""
+    cbf = CBFFilter(MODEL, ONE, discretization=discretization)
+    data = _states(1)[0]
+    before = cbf.filter(data, U).u.copy()
+    cbf.reset()
     own, _ = cbf.build_qp(data, U)
     assert own.hi is not None and own.lo is not None
     own.hi[:], own.lo[:] = 100.0, -100.0
     assert cbf.bounds is not None and cbf.bounds[1].tolist() == [1.0, 1.0]
     assert cbf.filter(data, U).u.tobytes() == before.tobytes()
-    with pytest.raises(InvalidParameterError, match="box sides"):
-        cbf.build_qp(data, U, box=(np.zeros(3), np.zeros(3)))
 
 
 @pytest.mark.parametrize("how", ["deepcopy", "pickle"])
@@ -162,6 +180,7 @@ def test_data_views_keep_the_last_few_and_follow_each() -> None:
     other = mujoco.MjData(MODEL)
     views._cache[id(other)] = (weakref.ref(datas[0]), make(datas[0]))
     assert np.shares_memory(views(other)[0], other.qpos)
+    assert views._data is other  # the last data met: held
     # a view does not keep its data alive: only the last data met is held
     alive = [weakref.ref(d) for d in datas]
     del datas, data
@@ -170,9 +189,13 @@ def test_data_views_keep_the_last_few_and_follow_each() -> None:
 
 
 def test_clipped_refuses_unequal_shapes() -> None:
-    for x, lo in ((np.zeros(3), np.zeros(2)), (np.zeros(2), np.zeros(3))):
+    for x, lo, hi in (
+        (np.zeros(3), np.zeros(2), np.zeros(2)),
+        (np.zeros(2), np.zeros(3), np.zeros(2)),
+        (np.zeros(2), np.zeros(2), np.zeros(3)),
+    ):
         with pytest.raises(ValueError, match="one shape"):
-            kernels.clipped(x, lo, lo)
+            kernels.clipped(x, lo, hi)
 
 
 def test_the_wrapper_still_refuses_a_non_finite_action() -> None:

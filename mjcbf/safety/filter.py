@@ -153,7 +153,7 @@ class CheckedAlpha(_FixedAlpha):
         object.__setattr__(self, "fn", fn)
 
     def __reduce__(self) -> tuple[type[CheckedAlpha], tuple[Callable[[float], float]]]:
-        return (CheckedAlpha, (self.fn,))
+        return (type(self), (self.fn,))
 
     def __call__(self, h: float) -> float:
         if not math.isfinite(h):  # the state's own values are beyond float range, not α's fault
@@ -182,7 +182,7 @@ class LinearAlpha(_FixedAlpha):
         object.__setattr__(self, "gain", gain)
 
     def __reduce__(self) -> tuple[type[LinearAlpha], tuple[float]]:
-        return (LinearAlpha, (self.gain,))
+        return (type(self), (self.gain,))
 
     def __call__(self, h: float) -> float:
         return self.gain * h
@@ -294,7 +294,7 @@ class CBFFilter:
             model, self.dynamics, self._obstacles, robot, self_collision, joint_limits
         )
         self.clearance = Clearance(model, barriers)
-        self._bounds = resolve_ctrl_bounds(model, ctrl_bounds)  # new arrays (validate.pair)
+        self._bounds = resolve_ctrl_bounds(model, ctrl_bounds)  # new arrays, not the caller's
         self.box = CtrlBox(model, self.dynamics.actuators, self._bounds)
         self.nu = model.nu
         self.discretization = discretization
@@ -487,22 +487,32 @@ class CBFFilter:
         self._check(data)
         u_hat = self._nominal(u_nominal)
         if box is not None:
-            box = (self._box_side(box[0]), self._box_side(box[1]))
+            box = self._box_argument(box)
         with self._busy:
             qp, headways = self._build_qp(data, u_hat, u_ref, headways, box=box)
         lo, hi = (None, None) if qp.lo is None or qp.hi is None else (qp.lo.copy(), qp.hi.copy())
         return qp._replace(lo=lo, hi=hi), headways
 
-    def _box_side(self, side: Array | None) -> Array | None:
-        """One side of a ``box=`` given to ``build_qp``: float64 of shape (nu,), or None."""
-        if side is None:
-            return None
-        arr = np.array(side, dtype=np.float64)
-        if arr.shape != (self.nu,):
+    def _box_argument(
+        self, box: tuple[Array | None, Array | None]
+    ) -> tuple[Array | None, Array | None]:
+        """A ``box=`` given to ``build_qp``: (None, None), or (lo, hi) as float64 of shape
+        (nu,), no NaN, lo ≤ hi; else ``InvalidParameterError``."""
+        if len(box) != 2:
+            raise InvalidParameterError(f"box must be (lo, hi), got {len(box)} items")
+        lo, hi = box
+        if lo is None and hi is None:
+            return None, None
+        if lo is None or hi is None:
+            raise InvalidParameterError("box must be (lo, hi) or (None, None), not one side")
+        lo, hi = np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
+        if lo.shape != (self.nu,) or hi.shape != (self.nu,):
             raise InvalidParameterError(
-                f"box sides must have shape ({self.nu},), got shape {arr.shape}"
+                f"box sides must have shape ({self.nu},), got shapes {lo.shape} and {hi.shape}"
             )
-        return arr
+        if np.isnan(lo).any() or np.isnan(hi).any() or np.any(lo > hi):
+            raise InvalidParameterError(f"box must have lo <= hi and no NaN, got {lo} and {hi}")
+        return lo, hi
 
     def _build_qp(
         self,

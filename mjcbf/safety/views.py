@@ -52,4 +52,4 @@ class DataViews:
         return self._views
 
     def __reduce__(self) -> tuple[type[DataViews], tuple[Callable[[mujoco.MjData], Any]]]:
-        return (DataViews, (self.make,))
+        return (type(self), (self.make,))
