@@ -36,6 +36,21 @@ Bounds = (
 )
 
 
+def check_box(name: str, lo: Array, hi: Array, nu: int, given: object) -> None:
+    """``InvalidParameterError`` naming ``name`` unless lo and hi [ctrl units] have shape
+    (nu,), no NaN and lo ≤ hi (``given``: what the caller was given, for the message)."""
+    if (
+        lo.shape != (nu,)
+        or hi.shape != (nu,)
+        or np.any(lo > hi)
+        or np.any(np.isnan(lo))
+        or np.any(np.isnan(hi))
+    ):
+        raise InvalidParameterError(
+            f"{name} must be two arrays of shape ({nu},) with lo <= hi and no NaN, got {given!r}"
+        )
+
+
 def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, Array] | None:
     """Resolve ``bounds``: "auto" = the model's ctrlrange where ctrl is limited, None = unbounded,
     or explicit (lo, hi) [ctrl units].
@@ -65,16 +80,7 @@ def resolve_ctrl_bounds(model: mujoco.MjModel, bounds: Bounds) -> tuple[Array, A
         return ctrlrange_clamp(model)
     lo = np.asarray(bounds[0], dtype=np.float64).reshape(-1)
     hi = np.asarray(bounds[1], dtype=np.float64).reshape(-1)
-    if (
-        lo.shape != (nu,)
-        or hi.shape != (nu,)
-        or np.any(lo > hi)
-        or np.any(np.isnan(lo))
-        or np.any(np.isnan(hi))
-    ):
-        raise InvalidParameterError(
-            f"ctrl_bounds must be two arrays of shape ({nu},) with lo <= hi, got {bounds!r}"
-        )
+    check_box("ctrl_bounds", lo, hi, nu, bounds)
     clamp_lo, clamp_hi = ctrlrange_clamp(model)
     # an env's float32 action space rounds the ctrlrange outwards by up to 6e-8 relative: such
     # bounds are the ctrlrange (clipped to it); beyond the tolerance they are refused

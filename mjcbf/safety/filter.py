@@ -21,7 +21,7 @@ from mjcbf.safety.barriers import (
     check_obstacles,
     pack_obstacles,
 )
-from mjcbf.safety.bounds import Bounds, CtrlBox, resolve_ctrl_bounds
+from mjcbf.safety.bounds import Bounds, CtrlBox, check_box, resolve_ctrl_bounds
 from mjcbf.safety.conditions import ContinuousCondition, SampledCondition
 from mjcbf.safety.dynamics import AffineDynamics, PointDynamics
 from mjcbf.safety.geometry import (
@@ -506,12 +506,7 @@ class CBFFilter:
         if lo is None or hi is None:
             raise InvalidParameterError("box must be (lo, hi) or (None, None), not one side")
         lo, hi = np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
-        if lo.shape != (self.nu,) or hi.shape != (self.nu,):
-            raise InvalidParameterError(
-                f"box sides must have shape ({self.nu},), got shapes {lo.shape} and {hi.shape}"
-            )
-        if np.isnan(lo).any() or np.isnan(hi).any() or np.any(lo > hi):
-            raise InvalidParameterError(f"box must have lo <= hi and no NaN, got {lo} and {hi}")
+        check_box("box", lo, hi, self.nu, box)
         return lo, hi
 
     def _build_qp(

@@ -178,4 +178,4 @@ class Frozen(Generic[T]):
         raise FrozenAttributeError(f"{self.name} is fixed at construction: {self.advice}")
 
     def __delete__(self, obj: object) -> None:
-        raise FrozenAttributeError(f"{self.name} is fixed at construction: {self.advice}")
+        self.__set__(obj, None)

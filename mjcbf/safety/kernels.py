@@ -279,11 +279,11 @@ def filter_rows(
         return 2, 0.0, 0.0, 0.0, 0.0, 0
     if not (within(qpos, MAX_VALUE) and within(qvel, MAX_VALUE)):
         return 3, 0.0, 0.0, 0.0, 0.0, 0
-    L, b, h, V = rows_parts(rows, u_hat.shape[0])
-    cbf_rows(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, L, b, h, V)
-    if not (within(L, _LARGEST) and within(b, _LARGEST) and within(h, _LARGEST)):
-        return 3, 0.0, 0.0, 0.0, 0.0, 0
     nu = u_hat.shape[0]
+    L, b, h, V = rows_parts(rows, nu)
+    cbf_rows(p, jacs, qvel, sol, kinds, geoms, dims, sizes, tau_d, gamma, L, b, h, V)
+    if not (finite(L) and finite(b) and finite(h)):
+        return 3, 0.0, 0.0, 0.0, 0.0, 0
     lo, hi = box[0], box[1]
     code = activeset.solve_box_rows(u_hat, L, b, lo, hi, u)
     slack = clip_and_slack(u, L, b, lo, hi, u)  # u stays in the box despite round-off
@@ -421,8 +421,8 @@ def usable(qpos, qvel, mocap_pos, mocap_quat):
     return (
         within(qpos, MAX_VALUE)
         and within(qvel, MAX_VALUE)
-        and within(mocap_pos, _LARGEST)
-        and within(mocap_quat, _LARGEST)
+        and finite(mocap_pos)
+        and finite(mocap_quat)
     )
 
 
