@@ -17,7 +17,7 @@ import pytest
 from mjcbf import SafeActionWrapper, Sphere
 from mjcbf.envs.model import ArmParameters, build_model
 from mjcbf.envs.two_link_arm import TwoLinkArmEnv
-from mjcbf.errors import InvalidActionError, InvalidParameterError
+from mjcbf.errors import InvalidActionError, InvalidParameterError, InvalidTypeError
 from mjcbf.safety import CBFFilter, kernels
 from mjcbf.safety.views import DataViews
 
@@ -102,7 +102,7 @@ def test_build_qp_takes_a_list_and_refuses_a_wrong_shape() -> None:
     data = _states(1)[0]
     qp, _ = cbf.build_qp(data, [-1.0, 0.7])  # type: ignore[arg-type]
     assert qp.u_nominal.tolist() == [-1.0, 0.7]
-    for bad in ([-1.0, 0.7, 0.0], [[-1.0, 0.7]], 0.5):
+    for bad in ([-1.0, 0.7, 0.0], [[-1.0, 0.7]], 0.5, "ab", [None, 1.0]):
         with pytest.raises(InvalidActionError, match="u_nominal"):
             cbf.build_qp(data, bad)  # type: ignore[arg-type]
     boxed, _ = cbf.build_qp(data, U, box=([-0.5, -0.5], [0.5, 0.5]))  # type: ignore[arg-type]
@@ -119,6 +119,8 @@ def test_build_qp_takes_a_list_and_refuses_a_wrong_shape() -> None:
     for bad_box, why in bad_boxes:
         with pytest.raises(InvalidParameterError, match=why):
             cbf.build_qp(data, U, box=bad_box)  # type: ignore[arg-type]
+    with pytest.raises(InvalidTypeError, match="box must be"):  # named, not NumPy's message
+        cbf.build_qp(data, U, box=(["a", "b"], [0.0, 0.0]))  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("discretization", ["continuous", "sampled"])

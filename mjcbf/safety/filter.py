@@ -70,6 +70,7 @@ PERIOD_STEPS_WHY = (
     "physics steps per control period, each simulated by every call; the benchmarks use <= 20"
 )
 _BOUNDS_VALID = "'auto', None or (lo, hi): two arrays of real numbers [ctrl units]"
+_BOX_VALID = "(lo, hi): two arrays of real numbers [ctrl units], or (None, None)"
 _ALPHA_VALID = "a gain > 0 [1/s] (a finite number) or an extended class-K callable"
 _RELINEARIZE = 1e-3  # [ctrl units] re-linearize the sampled-data rows when u moved further
 
@@ -486,6 +487,8 @@ class CBFFilter:
         copies (writing into them changes nothing of the filter)."""
         self._check(data)
         u_hat = self._nominal(u_nominal)
+        if not kernels.within(u_hat, MAX_VALUE):  # as filter refuses it
+            raise InvalidActionError(_bad_nominal(self.nu, u_hat))
         if box is not None:
             box = self._box_argument(box)
         with self._busy:
@@ -505,7 +508,7 @@ class CBFFilter:
             return None, None
         if lo is None or hi is None:
             raise InvalidParameterError("box must be (lo, hi) or (None, None), not one side")
-        lo, hi = np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
+        lo, hi = pair("box", (lo, hi), _BOX_VALID)  # numbers, named in the error
         check_box("box", lo, hi, self.nu, box)
         return lo, hi
 
@@ -571,7 +574,10 @@ class CBFFilter:
     def _nominal(self, u_nominal: Array) -> Array:
         """û as a float64 copy of shape (nu,) (results never alias the input), else
         ``InvalidActionError``; its values are checked where they are used."""
-        u_hat = np.array(u_nominal, dtype=np.float64)
+        try:
+            u_hat = np.array(u_nominal, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise InvalidActionError(f"u_nominal must be numbers, got {u_nominal!r}") from err
         if u_hat.shape != (self.nu,):
             raise InvalidActionError(_bad_nominal(self.nu, np.asarray(u_nominal)))
         return u_hat
